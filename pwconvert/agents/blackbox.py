@@ -1,0 +1,111 @@
+"""The one interface every checkpoint format is loaded into: encoder, head, and the agent's own output.
+
+The encoder is an ONNX graph (obs -> z) whatever the source format, so latents are computed with onnxruntime
+during collection and the same subgraph is reused, unchanged, in the exported bundle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from pwconvert.agents.onnx_graph import LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
+from pwconvert.errors import AgentError
+from pwconvert.runtime import make_session
+from pwconvert.spaces import ActionSpace
+
+# Split check: head(f_enc(s)) against the agent's own output on real states.
+SPLIT_RTOL = 1e-4
+SPLIT_ATOL = 1e-4
+
+
+@dataclass
+class BlackBox:
+    """A trained agent split as `pi(s) = W f_enc(s) + b`."""
+
+    format: str
+    path: Path
+    sha256: str
+    encoder: onnx.ModelProto
+    """obs (float32, [batch, *obs_shape]) -> z (float32, [batch, L])."""
+    head: LinearLayer
+    layers: list[LinearLayer]
+    """Every linear layer found, for messages and `inspect`."""
+    reference: Callable[[np.ndarray], np.ndarray]
+    """The agent's own forward pass (obs batch -> output), used only to check the split."""
+    _session: object = field(default=None, repr=False)
+
+    @property
+    def latent_size(self) -> int:
+        return int(self.head.weight.shape[1])
+
+    @property
+    def output_size(self) -> int:
+        return int(self.head.weight.shape[0])
+
+    def latents(self, obs: np.ndarray) -> np.ndarray:
+        """z = f_enc(obs) for a batch, with onnxruntime."""
+        if self._session is None:
+            self._session = make_session(self.encoder.SerializeToString())
+        return self._session.run(None, {"obs": np.ascontiguousarray(obs, dtype=np.float32)})[0]
+
+    def head_outputs(self, z: np.ndarray) -> np.ndarray:
+        """W z + b: the black box's output from its latent."""
+        return z @ self.head.weight.T + self.head.bias
+
+    def act(self, obs: np.ndarray, action_space: ActionSpace) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The black box's own env actions for a batch, with its latents and outputs (a rollout Policy)."""
+        z = self.latents(obs)
+        y = self.head_outputs(z)
+        return action_space.to_env(y), {"latents": z, "outputs": y}
+
+    def verify_split(self, obs: np.ndarray, where: str) -> float:
+        """Check on real states that head(f_enc(s)) equals the agent's output; return the max difference."""
+        expected = np.asarray(self.reference(obs), dtype=np.float32)
+        got = self.head_outputs(self.latents(obs))
+        if expected.shape != got.shape:
+            raise AgentError(
+                f"{self.path}: the agent outputs shape {tuple(expected.shape)} but its final linear layer "
+                f"'{self.head.name}' gives {tuple(got.shape)}. {self.candidates_text()}"
+            )
+        diff = float(np.max(np.abs(expected - got))) if expected.size else 0.0
+        if not np.allclose(got, expected, rtol=SPLIT_RTOL, atol=SPLIT_ATOL):
+            raise AgentError(
+                f"{self.path}: head(f_enc(s)) does not reproduce the agent's output on {len(obs)} real states of "
+                f"{where} (max |difference| {diff:.3g}, tolerance {SPLIT_ATOL:g} + {SPLIT_RTOL:g}*|output|), so "
+                f"'{self.head.name}' is not the layer that produces the output. {self.candidates_text()}"
+            )
+        return diff
+
+    def candidates_text(self) -> str:
+        found = ", ".join(f"'{layer.name}' ({layer.shape})" for layer in self.layers) or "none"
+        return (
+            f"Linear layers found: {found}. Name the final one in the manifest as agent.head, and make sure the "
+            "agent's forward returns that layer's output unchanged (no softmax, tanh or scaling after it)."
+        )
+
+
+def split_graph(graph: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
+    """Find the final linear layer (checking it against the manifest's agent.head) and cut out the encoder."""
+    layers = linear_layers(graph)
+    head = final_linear(graph)
+    found = ", ".join(f"'{layer.name}' ({layer.shape})" for layer in layers) or "none"
+    if head is None:
+        op, node = producer_of(graph, graph.output[0].name)
+        raise AgentError(
+            f"{path}: the agent's output is produced by a {op} operation ('{node}'), not by a linear layer, so it "
+            f"cannot be split as W f_enc(s) + b. Linear layers found: {found}. Make the agent's forward return the "
+            "final nn.Linear's output (apply softmax, tanh or scaling outside the module)."
+        )
+    if head_name is not None and head_name != head.name:
+        known = {layer.name for layer in layers}
+        what = "is a linear layer but not the final one" if head_name in known else "is not a linear layer of this agent"
+        raise AgentError(
+            f"{path}: agent.head is '{head_name}', which {what}; the agent's output comes from '{head.name}' "
+            f"({head.shape}). Linear layers found: {found}. Set agent.head to '{head.name}' or leave it null."
+        )
+    return extract_encoder(graph, head.input), head, layers

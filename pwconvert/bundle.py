@@ -1,0 +1,119 @@
+"""Write a `NAME.pwnet/` bundle atomically, and the file-hash bookkeeping validation relies on.
+
+Everything is written into a hidden temporary directory beside the target, hashed, checked by the caller
+(`pwconvert wrap` runs the full validation there), and only then renamed into place: a failure at any
+point leaves no partial bundle, and an existing bundle is replaced only by a complete, validated one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+from PIL import Image
+from safetensors.numpy import save_file
+
+from pwconvert.errors import BundleError
+from pwconvert.runtime import sha256_file
+from pwconvert.schema_validation import schema_errors
+
+BUNDLE_JSON = "bundle.json"
+MODEL = "model.onnx"
+WEIGHTS = "weights.safetensors"
+TEST_VECTORS = "test_vectors.npz"
+MODEL_CARD = "README.md"
+
+
+def slug(text: str) -> str:
+    """A file-name-safe version of a prototype name."""
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:40] or "prototype"
+
+
+@dataclass
+class BundleContents:
+    """Everything that goes into a bundle; `meta` is bundle.json without its `files` hashes."""
+
+    name: str
+    meta: dict[str, Any]
+    model: onnx.ModelProto
+    weights: dict[str, np.ndarray]
+    weights_metadata: dict[str, str]
+    test_vectors: dict[str, np.ndarray]
+    images: dict[str, Image.Image] = field(default_factory=dict)
+    """Relative path -> image (prototype pictures)."""
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    """Relative path -> array saved as .npy (prototype states)."""
+    model_card: Callable[[dict[str, Any]], str] | None = None
+    """Renders README.md from the final bundle.json content."""
+
+
+def file_hashes(root: Path) -> dict[str, str]:
+    """sha256 of every file under `root` except bundle.json, keyed by POSIX relative path."""
+    return {
+        p.relative_to(root).as_posix(): sha256_file(p)
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.relative_to(root).as_posix() != BUNDLE_JSON
+    }
+
+
+def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path], None] | None = None) -> Path:
+    """Write, hash, check, then move into `out_dir/NAME.pwnet`; returns the final path."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    final = out_dir / f"{contents.name}.pwnet"
+    if final.exists() and not (final / BUNDLE_JSON).is_file():
+        raise BundleError(f"{final} exists and is not a pwconvert bundle; pwconvert will not replace it. Remove it or choose another -o.")
+    staging = Path(tempfile.mkdtemp(prefix=f".{contents.name}.pwnet.", dir=out_dir))
+    try:
+        onnx.save_model(contents.model, str(staging / MODEL), save_as_external_data=False)
+        save_file({k: np.ascontiguousarray(v) for k, v in contents.weights.items()}, str(staging / WEIGHTS), metadata=contents.weights_metadata)
+        np.savez(staging / TEST_VECTORS, **contents.test_vectors)
+        for rel, image in contents.images.items():
+            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            image.save(staging / rel, format="PNG")
+        for rel, array in contents.arrays.items():
+            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            np.save(staging / rel, array, allow_pickle=False)
+        meta = dict(contents.meta)
+        if contents.model_card is not None:
+            (staging / MODEL_CARD).write_text(contents.model_card(meta))
+        meta["files"] = file_hashes(staging)
+        problems = schema_errors(meta, "bundle")
+        if problems:
+            raise BundleError("internal error: the bundle pwconvert built does not match schemas/bundle.schema.json: " + "; ".join(problems))
+        (staging / BUNDLE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+        _normalise_permissions(staging)
+        if check is not None:
+            check(staging)
+        _swap_into_place(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return final
+
+
+def _normalise_permissions(root: Path) -> None:
+    """mkdtemp makes a private directory; a bundle is ordinary output, readable as the umask allows."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [root, *root.rglob("*")]:
+        os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask)
+
+
+def _swap_into_place(staging: Path, final: Path) -> None:
+    if not final.exists():
+        staging.rename(final)
+        return
+    retired = Path(tempfile.mkdtemp(prefix=f".{final.name}.old.", dir=final.parent))
+    retired.rmdir()
+    final.rename(retired)
+    staging.rename(final)
+    shutil.rmtree(retired, ignore_errors=True)

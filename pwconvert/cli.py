@@ -1,0 +1,140 @@
+"""The `pwconvert` command: each command parses its arguments and calls one library function.
+
+Errors a user can fix (PWConvertError) become one paragraph on stderr and an exit code: 2 for bad input,
+1 for a bundle that fails validation. Set PWCONVERT_DEBUG=1 to see the traceback as well.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, NoReturn, TypeVar
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pwconvert import __version__
+from pwconvert.errors import PWConvertError
+
+app = typer.Typer(
+    name="pwconvert",
+    help="Wrap a trained RL agent in a Prototype-Wrapper Network and export an interpretable, validated ONNX bundle.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+out = Console()
+err = Console(stderr=True)
+T = TypeVar("T")
+
+
+def _fail(exc: PWConvertError) -> NoReturn:
+    """Print the error as one paragraph and exit with its code (the traceback only with PWCONVERT_DEBUG)."""
+    if os.environ.get("PWCONVERT_DEBUG"):
+        raise exc
+    err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    raise typer.Exit(exc.exit_code)
+
+
+def _run(action: Callable[[], T]) -> T:
+    """Call the library; a PWConvertError becomes a message and its exit code."""
+    try:
+        return action()
+    except PWConvertError as exc:
+        _fail(exc)
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"pwconvert {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+) -> None:
+    """pwconvert: interpretable RL agents as ONNX bundles."""
+
+
+@app.command()
+def wrap(
+    agent: Annotated[Path, typer.Argument(help="The trained agent: a TorchScript module or a torch.save'd nn.Module.")],
+    manifest: Annotated[Path, typer.Argument(help="The prototype manifest (YAML); see schemas/manifest.schema.json.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Directory that receives NAME.pwnet/.")] = Path("out"),
+    seed: Annotated[int | None, typer.Option(help="Override the manifest's data and training seeds.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module (runs code from the file).")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
+    from pwconvert.wrap import wrap as run_wrap
+
+    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty()))
+    out.print(_wrap_table(result))
+    out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
+
+
+def _wrap_table(result: Any) -> Table:
+    table = Table(title="pwconvert wrap", show_header=True, header_style="bold")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    as_text = (lambda v: f"{100 * v:.2f}%") if result.metric == "accuracy" else (lambda v: f"{v:.4g}")
+    for split in ("train", "val", "test"):
+        if split in result.fidelity:
+            label = {"train": "training", "val": "validation", "test": "held-out"}[split]
+            table.add_row(f"{result.metric} vs black box, {label} episodes", as_text(result.fidelity[split]))
+    if result.evaluation:
+        ev = result.evaluation
+        table.add_row(f"reward, bundle ({ev['episodes']} episodes)", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
+        table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
+        table.add_row(f"{result.metric} on states the bundle visits", as_text(ev["fidelity_on_visited"]))
+    worst = max(result.export.max_abs_diff.values())
+    table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g}")
+    for stage, seconds in result.timings.items():
+        table.add_row(f"time: {stage}", f"{seconds:.2f} s")
+    table.add_row("time: total", f"{sum(result.timings.values()):.2f} s")
+    return table
+
+
+@app.command()
+def validate(
+    bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
+    agent: Annotated[Path | None, typer.Option(help="Also check fidelity against this black box on fresh rollouts.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling the --agent file.")] = False,
+    episodes: Annotated[int, typer.Option(min=1, help="Fresh episodes for the --agent check.")] = 10,
+) -> None:
+    """Check a bundle: schema, hashes, ONNX, test vectors, prototypes, action space. Exit 0 pass, 1 fail, 2 bad input."""
+    from pwconvert.errors import BundleError
+    from pwconvert.validate import validate_bundle
+
+    if not bundle.is_dir():
+        _fail(BundleError(f"{bundle}: no such bundle directory. Pass the NAME.pwnet directory that `pwconvert wrap` wrote."))
+    if agent is not None and not agent.is_file():
+        _fail(BundleError(f"--agent {agent}: file not found. Pass the checkpoint the bundle was made from."))
+    report = _run(lambda: validate_bundle(bundle, agent=agent, trust=trust_checkpoint, episodes=episodes))
+    for line, check in zip(report.text().splitlines(), report.checks):
+        out.print(line, style=None if check.passed else "bold red", highlight=False, soft_wrap=True, markup=False)
+    out.print(report.text().splitlines()[-1], style="green" if report.passed else "bold red", highlight=False, markup=False)
+    raise typer.Exit(0 if report.passed else 1)
+
+
+@app.command()
+def inspect(
+    agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
+    env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in (gives the observation shape and checks the split).")] = ...,
+    head: Annotated[str | None, typer.Option(help="Name of the final linear layer, if not detected.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
+) -> None:
+    """Show what pwconvert sees in a checkpoint: format, linear layers, head, latent size, spaces."""
+    from pwconvert.inspection import inspect_agent
+
+    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint))
+    table = Table(title=f"pwconvert inspect {agent}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    for key, value in info.items():
+        table.add_row(key, str(value))
+    out.print(table)

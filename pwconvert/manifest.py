@@ -1,0 +1,215 @@
+"""The manifest: what to wrap and how, read from YAML, checked against `schemas/manifest.schema.json`.
+
+Schema checks happen here; checks that need the environment or the agent (number of actions, observation
+shape) happen where those are known, with the same kind of message.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from pwconvert.errors import ManifestError
+from pwconvert.schema_validation import schema_errors
+
+StateKind = Literal["class_mean", "random", "index", "file", "ideal"]
+Activation = Literal["identity", "tanh", "sigmoid", "relu"]
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    format: str = "auto"
+    """auto | torch | torchscript | sb3 | onnx; auto detects the format from the file's content."""
+    head: str | None = None
+    """Module path of the final linear layer; found from the graph when None."""
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    id: str
+    """A registered gymnasium id."""
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    """Passed to gymnasium.make."""
+    observation_labels: tuple[str, ...] = ()
+    """Names of the observation features, for charts of prototype states."""
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    episodes: int | None = 30
+    """Whole black-box episodes to collect (None when `steps` is given)."""
+    steps: int | None = None
+    """Collect this many steps instead of whole episodes."""
+    seed: int = 0
+    """Episode k is reset with seed `seed + k`, whatever the number of parallel environments."""
+    num_envs: int = 8
+    """Environments stepped together; one batched black-box call per step."""
+
+
+@dataclass(frozen=True)
+class StateChoice:
+    kind: StateKind
+    index: int | None = None
+    file: Path | None = None
+    image: Path | None = None
+    ideal: tuple[float, ...] | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """The choice as written in the manifest, for provenance in the bundle."""
+        if self.kind in ("class_mean", "random"):
+            return {"select": self.kind}
+        if self.kind == "index":
+            return {"index": self.index}
+        if self.kind == "ideal":
+            return {"ideal": list(self.ideal or ())}
+        return {"file": str(self.file)}
+
+
+@dataclass(frozen=True)
+class PrototypeSpec:
+    name: str
+    weight: float
+    """W'[i, j]: how strongly (and with which sign) this prototype's similarity drives its action."""
+    state: StateChoice
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    name: str
+    activation: Activation | None
+    """Continuous actions only; None means identity. Discrete scores are softmaxed."""
+    prototypes: tuple[PrototypeSpec, ...]
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    prototype_size: int = 50
+    """Width of each projection head's space (the paper's reference code: 50; 16 for CartPole)."""
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 0.01
+    """Adam learning rate."""
+    lr_decay: float = 0.95
+    """Exponential learning-rate decay per epoch."""
+    eps: float = 1e-5
+    """Similarity epsilon: the maximum similarity is log(1/eps)."""
+    seed: int = 0
+    holdout: float = 0.2
+    """Fraction of episodes held out to measure fidelity; never trained on."""
+    validation: float = 0.1
+    """Fraction of episodes used to pick the best epoch (0: keep the last epoch)."""
+
+
+@dataclass(frozen=True)
+class EvaluationSpec:
+    episodes: int = 30
+    """Episodes of the exported ONNX policy run after wrapping to measure its reward (0 skips)."""
+    seed: int = 1_000_000
+    """First evaluation seed; far from the data seeds so the bundle is scored on unseen episodes."""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    path: Path
+    name: str
+    agent: AgentSpec
+    env: EnvSpec
+    data: DataSpec
+    actions: tuple[ActionSpec, ...]
+    training: TrainingConfig
+    evaluation: EvaluationSpec
+
+    @property
+    def prototypes(self) -> list[tuple[int, PrototypeSpec]]:
+        """(action index, prototype) in bundle order: by action, then as listed."""
+        return [(i, p) for i, a in enumerate(self.actions) for p in a.prototypes]
+
+    def with_seed(self, seed: int) -> "Manifest":
+        """The same manifest with data and training seeded by `seed` (the CLI's --seed)."""
+        return replace(self, data=replace(self.data, seed=seed), training=replace(self.training, seed=seed))
+
+
+def default_name(env_id: str) -> str:
+    """`CartPole-v1` -> `cartpole`, `ALE/Pong-v5` -> `ale-pong`."""
+    base = re.sub(r"-v\d+$", "", env_id)
+    return re.sub(r"[^a-z0-9_.]+", "-", base.lower()).strip("-") or "agent"
+
+
+def load_manifest(path: str | Path) -> Manifest:
+    """Read and check a manifest; raise ManifestError naming the file, the field and the fix."""
+    path = Path(path)
+    if not path.is_file():
+        raise ManifestError(f"{path}: manifest file not found. Pass the path of a YAML manifest (see README.md).")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ManifestError(f"{path}: not valid YAML{where}: {getattr(exc, 'problem', exc)}. Fix the syntax.") from None
+    except UnicodeDecodeError:
+        raise ManifestError(f"{path}: not a text file; a manifest is YAML text.") from None
+    return parse_manifest(raw, path)
+
+
+def parse_manifest(raw: Any, path: Path) -> Manifest:
+    """Build a Manifest from already-parsed YAML; `path` locates relative files and names the file in errors."""
+    if not isinstance(raw, dict):
+        raise ManifestError(f"{path}: a manifest is a YAML mapping with keys pwconvert, env and actions; found {type(raw).__name__}.")
+    problems = schema_errors(raw, "manifest")
+    if problems:
+        raise ManifestError(f"{path}: the manifest does not match schemas/manifest.schema.json: " + "; ".join(problems) + ".")
+    base = path.parent
+    env = EnvSpec(
+        id=raw["env"]["id"],
+        kwargs=dict(raw["env"].get("kwargs") or {}),
+        observation_labels=tuple(raw["env"].get("observation_labels") or ()),
+    )
+    data_raw = raw.get("data") or {}
+    steps = data_raw.get("steps")
+    data = DataSpec(
+        episodes=None if steps is not None else data_raw.get("episodes", DataSpec.episodes),
+        steps=steps,
+        seed=data_raw.get("seed", DataSpec.seed),
+        num_envs=data_raw.get("num_envs", DataSpec.num_envs),
+    )
+    actions = tuple(_parse_action(a, base) for a in raw["actions"])
+    names = [p.name for a in actions for p in a.prototypes]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ManifestError(f"{path}: prototype names must be unique, but {', '.join(map(repr, duplicates))} appear more than once; rename them.")
+    return Manifest(
+        path=path,
+        name=raw.get("name") or default_name(env.id),
+        agent=AgentSpec(**(raw.get("agent") or {})),
+        env=env,
+        data=data,
+        actions=actions,
+        training=TrainingConfig(**(raw.get("training") or {})),
+        evaluation=EvaluationSpec(**(raw.get("evaluation") or {})),
+    )
+
+
+def _parse_action(raw: dict[str, Any], base: Path) -> ActionSpec:
+    return ActionSpec(
+        name=raw["name"],
+        activation=raw.get("activation"),
+        prototypes=tuple(
+            PrototypeSpec(name=p["name"], weight=float(p["weight"]), state=_parse_state(p["state"], base))
+            for p in raw["prototypes"]
+        ),
+    )
+
+
+def _parse_state(raw: dict[str, Any], base: Path) -> StateChoice:
+    if "select" in raw:
+        return StateChoice(kind=raw["select"])
+    if "index" in raw:
+        return StateChoice(kind="index", index=raw["index"])
+    if "ideal" in raw:
+        return StateChoice(kind="ideal", ideal=tuple(float(v) for v in raw["ideal"]))
+    image = base / raw["image"] if raw.get("image") else None
+    return StateChoice(kind="file", file=base / raw["file"], image=image)

@@ -1,0 +1,123 @@
+"""The Prototype-Wrapper Network (Kenny et al., ICLR 2023), working on cached latents z = f_enc(s).
+
+    z_ij = h_ij(z)                      one projection head per prototype (all heads batched)
+    sim_ij = log((d^2 + 1) / (d^2 + eps)),  d = |z_ij - p_ij|,  p_ij = h_ij(f_enc(s_p_ij))
+    a'_i = sum_j W'_ij sim_ij           W' fixed, set by a person
+    action = argmax a' (discrete) | act_i(a'_i) clipped to the Box (continuous)
+
+Each head is Linear -> row-wise normalisation -> ReLU -> Linear (the paper's InstanceNorm1d on a 2-D input
+normalises each row over its features, which is layer_norm without affine parameters).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pwconvert.spaces import ActionSpace
+
+NORM_EPS = 1e-5  # InstanceNorm1d's default
+ACTIVATIONS = {"identity": lambda x: x, "tanh": torch.tanh, "sigmoid": torch.sigmoid, "relu": torch.relu}
+
+
+class PrototypeHeads(nn.Module):
+    """P projection heads with stacked weights: one einsum per layer instead of a loop over P modules."""
+
+    def __init__(self, count: int, latent_size: int, size: int) -> None:
+        super().__init__()
+        self.w1 = nn.Parameter(torch.empty(count, latent_size, size))
+        self.b1 = nn.Parameter(torch.empty(count, size))
+        self.w2 = nn.Parameter(torch.empty(count, size, size))
+        self.b2 = nn.Parameter(torch.empty(count, size))
+        for weight, bias, fan_in in ((self.w1, self.b1, latent_size), (self.w2, self.b2, size)):
+            bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default initialisation, per head
+            nn.init.uniform_(weight, -bound, bound)
+            nn.init.uniform_(bias, -bound, bound)
+
+    @property
+    def size(self) -> int:
+        return self.w2.shape[-1]
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """Every head on every latent: (B, L) -> (B, P, D)."""
+        h = torch.einsum("bl,pld->bpd", z, self.w1) + self.b1
+        h = F.relu(F.layer_norm(h, (self.size,), eps=NORM_EPS))
+        return torch.einsum("bpd,pde->bpe", h, self.w2) + self.b2
+
+    def own(self, z: torch.Tensor) -> torch.Tensor:
+        """Head p on latent p only (the prototypes): (P, L) -> (P, D)."""
+        h = torch.einsum("pl,pld->pd", z, self.w1) + self.b1
+        h = F.relu(F.layer_norm(h, (self.size,), eps=NORM_EPS))
+        return torch.einsum("pd,pde->pe", h, self.w2) + self.b2
+
+
+class PWNet(nn.Module):
+    """Only `heads` is trained; the prototype latents and W' are fixed buffers."""
+
+    def __init__(
+        self,
+        prototype_latents: torch.Tensor,
+        weights: torch.Tensor,
+        activations: tuple[str, ...],
+        prototype_size: int,
+        eps: float,
+    ) -> None:
+        super().__init__()
+        count, latent_size = prototype_latents.shape
+        self.heads = PrototypeHeads(count, latent_size, prototype_size)
+        self.register_buffer("prototype_latents", prototype_latents.float())  # (P, L) f_enc(s_p)
+        self.register_buffer("weights", weights.float())  # (M, P) W'
+        self.activations = tuple(activations)
+        self.eps = float(eps)
+        self.register_buffer("cached_prototypes", None)  # (P, D) once cache_prototypes() ran
+
+    def prototypes(self) -> torch.Tensor:
+        """p_ij = h_ij(f_enc(s_p_ij)): (P, D); recomputed while training, a constant once cached."""
+        return self.cached_prototypes if self.cached_prototypes is not None else self.heads.own(self.prototype_latents)
+
+    def cache_prototypes(self) -> None:
+        """Freeze p_ij after training (Algorithm 1, line 13): inference no longer runs the prototypes' heads."""
+        with torch.no_grad():
+            self.cached_prototypes = self.heads.own(self.prototype_latents).detach()
+
+    def similarities(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, L) -> (B, P), each in (0, log(1/eps)]."""
+        d2 = (self.heads(z) - self.prototypes()).pow(2).sum(dim=-1)
+        return torch.log((d2 + 1.0) / (d2 + self.eps))
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action values a' (B, M), similarities (B, P))."""
+        sims = self.similarities(z)
+        return sims @ self.weights.T, sims
+
+    def activate(self, values: torch.Tensor) -> torch.Tensor:
+        """Continuous actions: each dimension's activation; discrete scores are returned unchanged."""
+        if not self.activations:
+            return values
+        return torch.stack([ACTIVATIONS[name](values[:, i]) for i, name in enumerate(self.activations)], dim=1)
+
+
+class ExportedPolicy(nn.Module):
+    """z -> (action, action_values, similarities), exactly the bundle's three outputs, prototypes cached."""
+
+    def __init__(self, model: PWNet, action_space: ActionSpace) -> None:
+        super().__init__()
+        if model.cached_prototypes is None:
+            model.cache_prototypes()
+        self.model = model
+        self.discrete = action_space.discrete
+        self.start = action_space.start
+        if not self.discrete:
+            self.register_buffer("low", torch.as_tensor(action_space.low, dtype=torch.float32))
+            self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        values, sims = self.model(z)
+        if self.discrete:
+            action = torch.argmax(values, dim=-1) + self.start
+        else:
+            action = torch.minimum(torch.maximum(self.model.activate(values), self.low), self.high)
+        return action, values, sims

@@ -1,0 +1,120 @@
+"""The bundle's model card, `README.md`: what the agent does, its prototypes, fidelity and reward.
+
+A YAML header as on model hubs, then text a person reads: the decision rule, every prototype with its
+picture and weight, how closely the wrapper follows the black box, and how to run it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import yaml
+
+
+def _score(stats: dict[str, Any] | None) -> str:
+    if not stats or stats.get("mean") is None or math.isnan(stats["mean"]):
+        return "n/a"
+    return f"{stats['mean']:.2f} ± {stats['se']:.2f}"
+
+
+def _fidelity(value: float | None, metric: str) -> str:
+    if value is None:
+        return "n/a"
+    return f"{100 * value:.2f}%" if metric == "accuracy" else f"{value:.4g}"
+
+
+def render_model_card(meta: dict[str, Any]) -> str:
+    fid = meta["metrics"]["fidelity"]
+    metric = fid["metric"]
+    evaluation = meta["metrics"].get("evaluation") or {}
+    env_id = meta["env"]["id"]
+    header = {
+        "library_name": "pwconvert",
+        "tags": ["reinforcement-learning", "interpretability", "prototype-wrapper-network", "onnx", env_id],
+        "pipeline_tag": "reinforcement-learning",
+        "metrics": [{"name": f"{metric} vs black box (held-out episodes)", "value": round(fid["test"], 6)}],
+    }
+    if evaluation.get("pwnet"):
+        header["metrics"].append({"name": f"mean episode reward ({evaluation['episodes']} episodes)", "value": round(evaluation["pwnet"]["mean"], 4)})
+    discrete = meta["action_space"]["type"] == "discrete"
+    rule = (
+        "For each action, a' = Σ W' · similarity to that action's prototypes; the agent takes the action with the largest a'."
+        if discrete
+        else "For each action dimension, a' = Σ W' · similarity to its prototypes, passed through the dimension's activation and clipped to the action bounds."
+    )
+    lines = [
+        "---",
+        yaml.safe_dump(header, sort_keys=False).rstrip(),
+        "---",
+        "",
+        f"# {meta['name']}: an interpretable {env_id} agent",
+        "",
+        f"A Prototype-Wrapper Network (PW-Net) made by pwconvert {meta['pwconvert_version']} around a "
+        f"{meta['source_agent']['format']} black box (`{meta['source_agent']['file']}`). Every decision is explained by "
+        "construction: the agent acts because the current state looks like one of the prototype states below.",
+        "",
+        f"**Decision rule.** {rule} Similarity is log((d² + 1)/(d² + ε)) with ε = {meta['model']['similarity_eps']:g}, "
+        f"at most {meta['model']['max_similarity']:.3f} (the state *is* the prototype).",
+        "",
+        "## Prototypes",
+        "",
+        "| # | action | prototype | W' | how chosen |",
+        "|---|---|---|---|---|",
+    ]
+    for i, proto in enumerate(meta["prototypes"]):
+        action = meta["actions"][proto["action"]]["name"]
+        lines.append(f"| {i} | {action} | {proto['name']} | {proto['weight']:+g} | `{_describe_selection(proto)}` |")
+    lines.append("")
+    for i, proto in enumerate(meta["prototypes"]):
+        action = meta["actions"][proto["action"]]["name"]
+        lines += [f"### {i}. {proto['name']} → {action} (W' {proto['weight']:+g})", "", f"![{proto['name']}]({proto['image']})", ""]
+    lines += [
+        "## Fidelity and reward",
+        "",
+        f"| measure | value |",
+        "|---|---|",
+        f"| {metric} vs black box, held-out episodes | {_fidelity(fid.get('test'), metric)} |",
+        f"| {metric} vs black box, training episodes | {_fidelity(fid.get('train'), metric)} |",
+    ]
+    if evaluation.get("pwnet"):
+        lines += [
+            f"| reward, this bundle ({evaluation['episodes']} episodes) | {_score(evaluation['pwnet'])} |",
+            f"| reward, black box (same seeds) | {_score(evaluation.get('black_box'))} |",
+            f"| {metric} vs black box on the states this bundle visits | {_fidelity(evaluation.get('fidelity_on_visited'), metric)} |",
+        ]
+    lines += [
+        "",
+        "## Use it",
+        "",
+        "```python",
+        "from pwconvert.runtime import Bundle  # numpy + onnxruntime only",
+        f'bundle = Bundle.load("{meta["name"]}.pwnet")',
+        "action = bundle.act(obs)          # what env.step takes",
+        "why = bundle.explain(obs)         # similarities, contributions W' * sim, deciding prototype",
+        "```",
+        "",
+        "Or with onnxruntime alone: `model.onnx` takes `obs` (float32, [batch, "
+        + ", ".join(str(d) for d in meta["observation_space"]["shape"])
+        + "]) and returns `action`, `action_values` and `similarities` (prototype order as above).",
+        "",
+        "## Provenance",
+        "",
+        f"- black box: `{meta['source_agent']['file']}` ({meta['source_agent']['format']}), sha256 `{meta['source_agent']['sha256']}`, "
+        f"head layer `{meta['source_agent']['head']}`, latent size {meta['source_agent']['latent_size']}",
+        f"- data: {meta['data']['episodes']} episodes, {meta['data']['states']} states, seed {meta['data']['seed']}; "
+        f"split by {meta['data']['split']['unit']}",
+        f"- training: {meta['training']['epochs']} epochs (best {meta['training']['best_epoch']}), batch {meta['training']['batch_size']}, "
+        f"lr {meta['training']['lr']:g}, prototype size {meta['training']['prototype_size']}, seed {meta['training']['seed']}",
+        f"- validate with `pwconvert validate {meta['name']}.pwnet`",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _describe_selection(proto: dict[str, Any]) -> str:
+    selection = proto["selection"]
+    text = ", ".join(f"{k}: {v}" for k, v in selection.items())
+    if proto.get("dataset_index") is not None:
+        text += f" → state #{proto['dataset_index']} (episode {proto['episode']}, step {proto['step']})"
+    return text

@@ -1,0 +1,170 @@
+"""Run a policy in the manifest's environment: collect the black box's data, or score any policy.
+
+Episode k is always reset with seed `seed + k`, whichever of the parallel environments runs it, so a dataset
+is the same whatever `num_envs` is, and any recorded state can be reproduced later by replaying its episode's
+recorded actions (that is how prototype frames are rendered without keeping every frame in memory).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pwconvert.envs import make_env
+from pwconvert.manifest import EnvSpec
+from pwconvert.progress import Progress
+from pwconvert.spaces import ActionSpace
+
+Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
+"""obs batch (B, *obs_shape) -> (env actions (B, ...), per-row extras such as latents)."""
+
+
+@dataclass
+class Trajectories:
+    """Rows are states, ordered by (episode, step); `obs[i]` is the state in which `actions[i]` was taken."""
+
+    obs: np.ndarray  # (N, *obs_shape) float32
+    actions: np.ndarray  # (N,) int64 or (N, M) float32
+    episode: np.ndarray  # (N,) int32, index into the per-episode arrays
+    step: np.ndarray  # (N,) int32
+    extras: dict[str, np.ndarray]  # (N, ...) each, from the policy
+    episode_seeds: np.ndarray  # (E,)
+    episode_returns: np.ndarray  # (E,) float64
+    episode_lengths: np.ndarray  # (E,)
+    episode_complete: np.ndarray  # (E,) bool: ended by the env, not cut by a step budget
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def mean_return(self) -> tuple[float, float]:
+        """Mean and standard error of the return over complete episodes."""
+        returns = self.episode_returns[self.episode_complete]
+        if len(returns) == 0:
+            return float("nan"), float("nan")
+        se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
+        return float(np.mean(returns)), se
+
+
+@dataclass
+class _Slot:
+    env: object
+    obs: np.ndarray | None = None
+    episode: int = -1
+    step: int = 0
+    total: float = 0.0
+
+
+def run_episodes(
+    spec: EnvSpec,
+    policy: Policy,
+    seed: int,
+    episodes: int | None = None,
+    steps: int | None = None,
+    num_envs: int = 8,
+    progress: Progress | None = None,
+) -> Trajectories:
+    """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call."""
+    if (episodes is None) == (steps is None):
+        raise ValueError("give exactly one of episodes and steps")
+    width = min(num_envs, episodes) if episodes is not None else num_envs
+    slots = [_Slot(make_env(spec)) for _ in range(width)]
+    rows: dict[str, list[np.ndarray]] = {"obs": [], "actions": [], "episode": [], "step": []}
+    extras: dict[str, list[np.ndarray]] = {}
+    seeds: list[int] = []
+    returns: list[float] = []
+    lengths: list[int] = []
+    complete: list[bool] = []
+    collected = 0
+
+    def start(slot: _Slot) -> bool:
+        if episodes is not None and len(seeds) >= episodes:
+            return False
+        if steps is not None and collected >= steps:
+            return False
+        slot.episode, slot.step, slot.total = len(seeds), 0, 0.0
+        seeds.append(seed + slot.episode)
+        returns.append(0.0)
+        lengths.append(0)
+        complete.append(False)
+        obs, _ = slot.env.reset(seed=seeds[-1])
+        slot.obs = np.asarray(obs, dtype=np.float32)
+        return True
+
+    active = [s for s in slots if start(s)]
+    while active:
+        batch = np.stack([s.obs for s in active])
+        actions, info = policy(batch)
+        rows["obs"].append(batch)
+        rows["actions"].append(actions)
+        rows["episode"].append(np.array([s.episode for s in active], np.int32))
+        rows["step"].append(np.array([s.step for s in active], np.int32))
+        for key, value in info.items():
+            extras.setdefault(key, []).append(value)
+        collected += len(active)
+        still = []
+        for slot, action in zip(active, actions):
+            obs, reward, terminated, truncated, _ = slot.env.step(action.item() if actions.ndim == 1 else action)
+            slot.step += 1
+            slot.total += float(reward)
+            returns[slot.episode], lengths[slot.episode] = slot.total, slot.step
+            ended = terminated or truncated
+            if ended:
+                complete[slot.episode] = True
+                if progress is not None and episodes is not None:
+                    progress.advance(1)
+            if not ended and (steps is None or collected < steps):
+                slot.obs = np.asarray(obs, dtype=np.float32)
+                still.append(slot)
+            elif start(slot):
+                still.append(slot)
+        if progress is not None and steps is not None:
+            progress.advance(len(active))
+        active = still
+    for slot in slots:
+        slot.env.close()
+    episode = np.concatenate(rows["episode"])
+    step = np.concatenate(rows["step"])
+    order = np.lexsort((step, episode))
+    return Trajectories(
+        obs=np.concatenate(rows["obs"])[order],
+        actions=np.concatenate(rows["actions"])[order],
+        episode=episode[order],
+        step=step[order],
+        extras={k: np.concatenate(v)[order] for k, v in extras.items()},
+        episode_seeds=np.array(seeds, np.int64),
+        episode_returns=np.array(returns, np.float64),
+        episode_lengths=np.array(lengths, np.int64),
+        episode_complete=np.array(complete, bool),
+    )
+
+
+def random_policy(action_space: ActionSpace, seed: int) -> Policy:
+    """Uniformly random actions (a Box side without bounds draws from a unit normal), seeded."""
+    rng = np.random.default_rng(seed)
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        if action_space.discrete:
+            return rng.integers(action_space.start, action_space.start + action_space.size, len(obs)), {}
+        low, high = action_space.low, action_space.high
+        draw = rng.uniform(np.where(np.isfinite(low), low, -1), np.where(np.isfinite(high), high, 1), (len(obs), action_space.size))
+        return draw.astype(np.float32), {}
+
+    return act
+
+
+def replay_frame(spec: EnvSpec, data: Trajectories, row: int) -> np.ndarray | None:
+    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges."""
+    episode, step = int(data.episode[row]), int(data.step[row])
+    env = make_env(spec, render=True)
+    try:
+        obs, _ = env.reset(seed=int(data.episode_seeds[episode]))
+        for action in data.actions[(data.episode == episode) & (data.step < step)]:
+            obs, *_ = env.step(action.item() if data.actions.ndim == 1 else action)
+        if not np.allclose(np.asarray(obs, np.float32), data.obs[row], rtol=1e-5, atol=1e-6):
+            return None  # the environment is not deterministic under its seed
+        frame = env.render()
+    finally:
+        env.close()
+    return np.asarray(frame, dtype=np.uint8) if frame is not None else None

@@ -1,0 +1,175 @@
+"""Run a pwconvert bundle in an app: numpy and onnxruntime only, never torch.
+
+    from pwconvert.runtime import Bundle
+    bundle = Bundle.load("out/cartpole.pwnet")
+    action = bundle.act(obs)                 # what env.step takes
+    why = bundle.explain(obs)                # similarities, contributions W' * sim, deciding prototype
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from pwconvert.errors import BundleError
+from pwconvert.spaces import ActionSpace, ObservationSpace
+
+OUTPUTS = ("action", "action_values", "similarities")
+
+
+def make_session(model: bytes | str | Path, threads: int | None = None) -> ort.InferenceSession:
+    """A CPU inference session with full graph optimisation and quiet logging."""
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    source = str(model) if isinstance(model, Path) else model
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    """bundle.json of the bundle directory `path`, parsed but not validated."""
+    meta_path = path / "bundle.json"
+    if not meta_path.is_file():
+        raise BundleError(f"{path}: not a pwconvert bundle (no bundle.json). Pass the NAME.pwnet directory that `pwconvert wrap` wrote.")
+    try:
+        return json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{meta_path}: not valid JSON ({exc}); the bundle is corrupted. Re-run `pwconvert wrap`.") from None
+
+
+@dataclass(frozen=True)
+class Prototype:
+    index: int
+    """Position in the `similarities` output."""
+    name: str
+    action: int
+    """Index of the action (discrete) or action dimension (continuous) it drives."""
+    action_name: str
+    weight: float
+    """W'[action, index]."""
+    image: Path
+    state: Path
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """Why the bundle acts as it does on one state, read straight off the network's own computation."""
+
+    action: Any
+    """What env.step takes: an int (discrete) or a float32 array (continuous)."""
+    action_values: np.ndarray  # (M,) pre-activation a'
+    similarities: np.ndarray  # (P,)
+    contributions: np.ndarray  # (P,) W' * sim, each to its own action
+    prototypes: tuple[Prototype, ...]
+    most_similar: Prototype
+    deciding: tuple[Prototype, ...]
+    """Discrete: the chosen action's largest contributor. Continuous: one per action dimension, largest |W' * sim|."""
+
+
+class Bundle:
+    """A loaded `NAME.pwnet/` directory."""
+
+    def __init__(self, path: Path, meta: dict[str, Any], session: ort.InferenceSession):
+        self.path = path
+        self.meta = meta
+        self.session = session
+        self.observation_space = ObservationSpace.from_json(meta["observation_space"])
+        self.action_space = ActionSpace.from_json(meta["action_space"])
+        self.action_names = [a["name"] for a in meta["actions"]]
+        self.prototypes = tuple(
+            Prototype(
+                index=i,
+                name=p["name"],
+                action=int(p["action"]),
+                action_name=self.action_names[int(p["action"])],
+                weight=float(p["weight"]),
+                image=path / p["image"],
+                state=path / p["state"],
+            )
+            for i, p in enumerate(meta["prototypes"])
+        )
+        self._proto_action = np.array([p.action for p in self.prototypes])
+        self._proto_weight = np.array([p.weight for p in self.prototypes], dtype=np.float32)
+
+    @classmethod
+    def load(cls, path: str | Path, threads: int | None = None, verify: bool = True) -> "Bundle":
+        """Open a bundle; with `verify`, refuse a model.onnx whose sha256 differs from bundle.json's."""
+        path = Path(path)
+        meta = read_meta(path)
+        model_path = path / "model.onnx"
+        if verify:
+            expected = meta.get("files", {}).get("model.onnx")
+            if not model_path.is_file() or sha256_file(model_path) != expected:
+                raise BundleError(
+                    f"{model_path}: missing or different from the sha256 recorded in bundle.json; the bundle was "
+                    "modified or corrupted. Run `pwconvert validate` on it, or re-run `pwconvert wrap`."
+                )
+        return cls(path, meta, make_session(model_path, threads))
+
+    def _batch(self, obs: Any) -> tuple[np.ndarray, bool]:
+        array = np.asarray(obs, dtype=np.float32)
+        shape = self.observation_space.shape
+        if array.shape == shape:
+            return array[None], True
+        if array.shape[1:] == shape:
+            return array, False
+        raise ValueError(f"observation has shape {array.shape}; this bundle takes {shape} or a batch (B, {', '.join(map(str, shape))})")
+
+    def run(self, obs: Any) -> dict[str, np.ndarray]:
+        """All three outputs for a batch (or one observation, as a batch of 1)."""
+        batch, _ = self._batch(obs)
+        return dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {"obs": batch})))
+
+    def act(self, obs: Any) -> Any:
+        """The action for one observation, or an array of actions for a batch."""
+        batch, single = self._batch(obs)
+        (action,) = self.session.run(["action"], {"obs": batch})
+        if not single:
+            return action
+        return int(action[0]) if self.action_space.discrete else action[0]
+
+    def explain(self, obs: Any) -> Explanation:
+        """The decision on one observation, with every prototype's similarity and contribution."""
+        batch, single = self._batch(obs)
+        if not single:
+            raise ValueError("explain takes one observation; call it per state, or use run() for a batch")
+        out = self.run(batch)
+        sims = out["similarities"][0]
+        contributions = self._proto_weight * sims
+        if self.action_space.discrete:
+            chosen = int(out["action"][0]) - self.action_space.start
+            own = np.flatnonzero(self._proto_action == chosen)
+            deciding: tuple[Prototype, ...] = (self.prototypes[int(own[np.argmax(contributions[own])])],)
+            action: Any = int(out["action"][0])
+        else:
+            deciding = tuple(
+                self.prototypes[int(own[np.argmax(np.abs(contributions[own]))])]
+                for own in (np.flatnonzero(self._proto_action == i) for i in range(self.action_space.size))
+            )
+            action = out["action"][0]
+        return Explanation(
+            action=action,
+            action_values=out["action_values"][0],
+            similarities=sims,
+            contributions=contributions,
+            prototypes=self.prototypes,
+            most_similar=self.prototypes[int(np.argmax(sims))],
+            deciding=deciding,
+        )

@@ -1,0 +1,60 @@
+"""Load the JSON Schemas shipped with pwconvert and turn schema errors into messages a user can act on."""
+
+from __future__ import annotations
+
+import difflib
+import json
+from functools import lru_cache
+from importlib.resources import files
+from typing import Any
+
+import jsonschema
+
+
+@lru_cache(maxsize=None)
+def load_schema(name: str) -> dict[str, Any]:
+    """The schema `schemas/NAME.schema.json`, as shipped inside the installed package."""
+    return json.loads(files("pwconvert").joinpath("schemas", f"{name}.schema.json").read_text())
+
+
+def field_path(path: Any) -> str:
+    """`actions[0].prototypes[1].weight` from a jsonschema error path; `(top level)` for the root."""
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _describe(error: jsonschema.ValidationError) -> str:
+    """One sentence saying what is wrong with one field and how to fix it."""
+    where = field_path(error.absolute_path)
+    if error.validator == "additionalProperties":
+        allowed = sorted(error.schema.get("properties", {}))
+        extra = sorted(set(error.instance) - set(allowed))
+        hints = []
+        for key in extra:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hints.append(f"'{key}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+        return f"{where}: unknown key {', '.join(hints)}; allowed keys are {', '.join(allowed)}"
+    if error.validator == "required":
+        return f"{where}: {error.message}; add it"
+    if error.validator == "oneOf" and where.endswith(".state"):
+        return (
+            f"{where}: {json.dumps(error.instance)} is not a prototype state; use one of "
+            "{select: class_mean}, {select: random}, {index: N}, {file: state.npy}, {ideal: [a1, a2, ...]}"
+        )
+    if error.validator == "enum":
+        choices = ", ".join(json.dumps(v) for v in error.validator_value)
+        return f"{where}: {json.dumps(error.instance)} is not allowed; choose one of {choices}"
+    if error.validator == "type":
+        return f"{where}: {json.dumps(error.instance)} should be of type {error.validator_value}"
+    if error.validator == "not" and where == "data":
+        return "data: give either 'episodes' or 'steps', not both"
+    return f"{where}: {error.message}"
+
+
+def schema_errors(instance: Any, schema_name: str, limit: int = 8) -> list[str]:
+    """Every schema violation of `instance` (up to `limit`), as actionable sentences, in document order."""
+    validator = jsonschema.Draft202012Validator(load_schema(schema_name))
+    errors = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.absolute_path])
+    return [_describe(e) for e in errors[:limit]]

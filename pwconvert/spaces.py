@@ -1,0 +1,74 @@
+"""Observation and action spaces as plain data, shared by the converter, the bundle and the runtime.
+
+Imports numpy only: the runtime reads these from `bundle.json` without gymnasium or torch.
+JSON has no infinity, so an unbounded side of a Box is written as null.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def _bounds_to_json(values: np.ndarray) -> list[Any]:
+    return [None if not np.isfinite(v) else float(v) for v in np.asarray(values, dtype=np.float64).ravel()]
+
+
+def _bounds_from_json(values: list[Any], fill: float, shape: tuple[int, ...]) -> np.ndarray:
+    return np.array([fill if v is None else v for v in values], dtype=np.float32).reshape(shape)
+
+
+@dataclass(frozen=True)
+class ObservationSpace:
+    shape: tuple[int, ...]
+    low: np.ndarray
+    high: np.ndarray
+
+    def to_json(self) -> dict[str, Any]:
+        return {"type": "box", "shape": list(self.shape), "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "ObservationSpace":
+        shape = tuple(data["shape"])
+        return cls(shape, _bounds_from_json(data["low"], -np.inf, shape), _bounds_from_json(data["high"], np.inf, shape))
+
+
+@dataclass(frozen=True)
+class ActionSpace:
+    """Discrete(n, start) or a 1-D Box(low, high); `size` is M, the number of PW-Net actions."""
+
+    kind: str  # "discrete" | "box"
+    size: int
+    start: int = 0
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
+
+    @property
+    def discrete(self) -> bool:
+        return self.kind == "discrete"
+
+    def to_json(self) -> dict[str, Any]:
+        if self.discrete:
+            return {"type": "discrete", "n": self.size, "start": self.start}
+        return {"type": "box", "shape": [self.size], "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "ActionSpace":
+        if data["type"] == "discrete":
+            return cls("discrete", int(data["n"]), start=int(data.get("start", 0)))
+        size = int(data["shape"][0])
+        return cls("box", size, low=_bounds_from_json(data["low"], -np.inf, (size,)), high=_bounds_from_json(data["high"], np.inf, (size,)))
+
+    def to_env(self, values: np.ndarray) -> np.ndarray:
+        """Action values (B, M) -> what `env.step` takes: argmax (+ start) for discrete, clipped to the Box."""
+        if self.discrete:
+            return np.argmax(values, axis=-1).astype(np.int64) + self.start
+        return np.clip(values, self.low, self.high).astype(np.float32)
+
+    def contains(self, actions: np.ndarray) -> np.ndarray:
+        """Per-row: is this action one that `env.step` accepts?"""
+        if self.discrete:
+            return (actions >= self.start) & (actions < self.start + self.size)
+        return np.all((actions >= self.low) & (actions <= self.high), axis=-1)

@@ -1,0 +1,161 @@
+"""Train the PW-Net heads to imitate the black box, on cached latents only (the encoder is frozen).
+
+Loss as in the paper: cross-entropy against the black box's action for discrete action spaces, MSE against
+its action for continuous ones. Data is split by episode, so the held-out fidelity is measured on whole
+episodes the heads never saw; a validation split picks the best epoch.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pwconvert.manifest import TrainingConfig
+from pwconvert.model import PWNet
+from pwconvert.progress import Progress
+from pwconvert.spaces import ActionSpace
+
+_EVAL_CHUNK = 65536
+_MIN_EPISODES_FOR_EPISODE_SPLIT = 5
+_BLOCKS = 10
+
+
+@dataclass(frozen=True)
+class Splits:
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+    unit: str
+    """'episode', or 'block' (contiguous tenths of the data) when there are too few episodes."""
+
+
+def split_rows(episode: np.ndarray, holdout: float, validation: float, seed: int) -> Splits:
+    """Row indices of the train, validation and held-out test sets, by whole episodes."""
+    episodes = np.unique(episode)
+    if len(episodes) >= _MIN_EPISODES_FOR_EPISODE_SPLIT:
+        unit, groups = "episode", [np.flatnonzero(episode == e) for e in episodes]
+    else:
+        unit, groups = "block", np.array_split(np.arange(len(episode)), _BLOCKS)
+    order = np.random.default_rng(seed).permutation(len(groups))
+    n_test = max(1, int(round(holdout * len(groups))))
+    n_val = int(round(validation * len(groups)))
+    if validation > 0 and n_val == 0 and len(groups) - n_test >= 3:
+        n_val = 1
+    pick = lambda ids: np.sort(np.concatenate([groups[i] for i in ids])) if len(ids) else np.zeros(0, np.int64)  # noqa: E731
+    return Splits(
+        train=pick(order[n_test + n_val :]), val=pick(order[n_test : n_test + n_val]), test=pick(order[:n_test]), unit=unit
+    )
+
+
+def imitation_targets(actions: np.ndarray, action_space: ActionSpace) -> np.ndarray:
+    """What the heads learn to reproduce: the black box's action index, or its (clipped) action vector."""
+    if action_space.discrete:
+        return (actions - action_space.start).astype(np.int64)
+    return actions.astype(np.float32)
+
+
+@dataclass
+class TrainResult:
+    model: PWNet
+    metric: str
+    """'accuracy' (discrete) or 'mse' (continuous), against the black box's action."""
+    fidelity: dict[str, float]
+    """The metric on each split: train, val (when used) and test (held out)."""
+    best_epoch: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, action_space: ActionSpace) -> tuple[float, float]:
+    """(accuracy or MSE against the black box, training loss) on a whole split, in chunks."""
+    hits, sq_err, loss, n = 0.0, 0.0, 0.0, len(z)
+    if n == 0:
+        return float("nan"), float("nan")
+    with torch.no_grad():
+        for start in range(0, n, _EVAL_CHUNK):
+            values, _ = model(z[start : start + _EVAL_CHUNK])
+            target = targets[start : start + _EVAL_CHUNK]
+            loss += float(_loss(model, values, target, action_space.discrete)) * len(target)
+            if action_space.discrete:
+                hits += float((values.argmax(dim=-1) == target).sum())
+            else:
+                low, high = torch.as_tensor(action_space.low), torch.as_tensor(action_space.high)
+                action = torch.minimum(torch.maximum(model.activate(values), low), high)
+                sq_err += float((action - target).pow(2).mean(dim=1).sum())
+    return (hits / n if action_space.discrete else sq_err / n), loss / n
+
+
+def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
+    if discrete:
+        return F.cross_entropy(values, target)
+    return F.mse_loss(model.activate(values), target)
+
+
+def _better(metric: str, score: float, best: float | None) -> bool:
+    if best is None:
+        return True
+    return score > best if metric == "accuracy" else score < best
+
+
+def train_pwnet(
+    prototype_latents: np.ndarray,
+    weights: np.ndarray,
+    activations: tuple[str, ...],
+    latents: np.ndarray,
+    targets: np.ndarray,
+    splits: Splits,
+    config: TrainingConfig,
+    action_space: ActionSpace,
+    show_progress: bool = False,
+) -> TrainResult:
+    """Train the heads with Adam and exponential learning-rate decay; keep the best epoch on validation."""
+    started = time.perf_counter()
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
+    optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    z = torch.as_tensor(latents, dtype=torch.float32)
+    y = torch.as_tensor(targets)
+    z_train, y_train = z[splits.train], y[splits.train]
+    z_val, y_val = z[splits.val], y[splits.val]
+    metric = "accuracy" if action_space.discrete else "mse"
+    history: list[dict[str, float]] = []
+    best_score, best_epoch, best_state = None, config.epochs, None
+    with Progress("training", total=config.epochs, enabled=show_progress) as bar:
+        for epoch in range(1, config.epochs + 1):
+            model.train()
+            order = torch.randperm(len(z_train), generator=generator)
+            total = 0.0
+            for batch in order.split(config.batch_size):
+                values, _ = model(z_train[batch])
+                loss = _loss(model, values, y_train[batch], action_space.discrete)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                total += loss.item() * len(batch)
+            schedule.step()
+            model.eval()
+            entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train))}
+            status = f"loss {entry['train_loss']:.4f}"
+            if len(z_val):
+                entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, action_space)
+                status += f"  val {metric} {entry['val_' + metric]:.4f}"
+                if _better(metric, entry["val_" + metric], best_score):
+                    best_score, best_epoch = entry["val_" + metric], epoch
+                    best_state = copy.deepcopy(model.heads.state_dict())
+            history.append(entry)
+            bar.advance(1, status=status)
+    if best_state is not None:
+        model.heads.load_state_dict(best_state)
+    model.eval()
+    model.cache_prototypes()
+    scores = {"train": fidelity(model, z_train, y_train, action_space)[0], "test": fidelity(model, z[splits.test], y[splits.test], action_space)[0]}
+    if len(z_val):
+        scores["val"] = fidelity(model, z_val, y_val, action_space)[0]
+    return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started)

@@ -1,0 +1,299 @@
+"""`pwconvert validate`: the CI gate for a bundle, as a checklist that runs every check and reports each.
+
+Each check prints one line with its measured value and tolerance. A check that cannot run (a missing file, an
+unreadable graph) fails with the reason rather than stopping the others.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pwconvert.bundle import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes
+from pwconvert.runtime import OUTPUTS, make_session, read_meta
+from pwconvert.schema_validation import schema_errors
+from pwconvert.spaces import ActionSpace
+
+VECTOR_RTOL = 1e-4
+VECTOR_ATOL = 1e-4
+SELF_SIMILARITY_TOL = 1e-3
+WEIGHTS_TOL = 1e-3
+TIE_MARGIN = 1e-4
+ACCURACY_DROP = 0.02
+"""--agent: fresh-rollout accuracy may fall this far below the bundle's recorded held-out accuracy."""
+MSE_FACTOR = 2.0
+"""--agent: fresh-rollout MSE may be this many times the recorded held-out MSE (plus 1e-3)."""
+
+
+Outcome = tuple  # (passed, measured[, tolerance])
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    measured: str
+    tolerance: str = ""
+
+    def line(self) -> str:
+        tol = f"  (tolerance {self.tolerance})" if self.tolerance else ""
+        return f"{'PASS' if self.passed else 'FAIL'}  {self.name:<18} {self.measured}{tol}"
+
+
+@dataclass
+class Report:
+    path: Path
+    checks: list[Check] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.checks) and all(c.passed for c in self.checks)
+
+    def failures(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def text(self) -> str:
+        verdict = "bundle is valid" if self.passed else f"{len(self.failures())} check(s) failed"
+        return "\n".join([*(c.line() for c in self.checks), f"{self.path}: {verdict}"])
+
+
+class _Context:
+    """What the checks share, loaded lazily so one broken file fails only the checks that need it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._cache: dict[str, Any] = {}
+
+    def _get(self, key: str, make: Callable[[], Any]) -> Any:
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self._get("meta", lambda: read_meta(self.path))
+
+    @property
+    def session(self) -> Any:
+        return self._get("session", lambda: make_session(self.path / MODEL))
+
+    @property
+    def vectors(self) -> dict[str, np.ndarray]:
+        def load() -> dict[str, np.ndarray]:
+            with np.load(self.path / TEST_VECTORS, allow_pickle=False) as data:
+                return {k: data[k] for k in data.files}
+
+        return self._get("vectors", load)
+
+    @property
+    def action_space(self) -> ActionSpace:
+        return ActionSpace.from_json(self.meta["action_space"])
+
+    def run(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        return dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {"obs": obs.astype(np.float32)})))
+
+
+def _schema(ctx: _Context) -> Outcome:
+    problems = schema_errors(ctx.meta, "bundle")
+    return (not problems, "; ".join(problems) or "bundle.json matches schemas/bundle.schema.json")
+
+
+def _files(ctx: _Context) -> Outcome:
+    recorded: dict[str, str] = ctx.meta.get("files") or {}
+    actual = file_hashes(ctx.path)
+    missing = sorted(set(recorded) - set(actual))
+    changed = sorted(f for f in set(recorded) & set(actual) if recorded[f] != actual[f])
+    unlisted = sorted(set(actual) - set(recorded))
+    problems = [f"{f}: missing" for f in missing] + [f"{f}: sha256 differs" for f in changed] + [f"{f}: not listed in {BUNDLE_JSON}" for f in unlisted]
+    return (not problems and bool(recorded), "; ".join(problems) or f"{len(recorded)} files match their sha256")
+
+
+def _onnx_check(ctx: _Context) -> Outcome:
+    import onnx
+
+    model = onnx.load(str(ctx.path / MODEL), load_external_data=False)
+    external = [t.name for t in model.graph.initializer if t.data_location == onnx.TensorProto.EXTERNAL]
+    onnx.checker.check_model(model, full_check=True)
+    ctx._cache["onnx"] = model
+    return (not external, f"external data in {external}" if external else "full check passed, one file, no external data")
+
+
+def _metadata(ctx: _Context) -> Outcome:
+    import json
+
+    import onnx
+
+    model = ctx._cache.get("onnx") or onnx.load(str(ctx.path / MODEL), load_external_data=False)
+    props = {p.key: p.value for p in model.metadata_props}
+    meta = ctx.meta
+    expected = {
+        "pwconvert_bundle": str(meta["pwconvert_bundle"]),
+        "action_names": [a["name"] for a in meta["actions"]],
+        "prototype_names": [p["name"] for p in meta["prototypes"]],
+        "prototype_weights": [p["weight"] for p in meta["prototypes"]],
+    }
+    wrong = []
+    for key, value in expected.items():
+        got = props.get(key)
+        parsed = got if isinstance(value, str) else (json.loads(got) if got is not None else None)
+        if parsed != value:
+            wrong.append(f"{key}: graph has {got!r}")
+    return (not wrong, "; ".join(wrong) or "ONNX metadata_props agree with bundle.json")
+
+
+def _interface(ctx: _Context) -> Outcome:
+    meta = ctx.meta
+    obs_shape = tuple(meta["observation_space"]["shape"])
+    inputs = ctx.session.get_inputs()
+    problems = []
+    if [i.name for i in inputs] != ["obs"] or inputs[0].type != "tensor(float)" or tuple(inputs[0].shape[1:]) != obs_shape:
+        problems.append(f"input is {[(i.name, i.type, i.shape) for i in inputs]}, expected obs float [batch, {', '.join(map(str, obs_shape))}]")
+    names = [o.name for o in ctx.session.get_outputs()]
+    if names != list(OUTPUTS):
+        problems.append(f"outputs are {names}, expected {list(OUTPUTS)}")
+    vectors = ctx.vectors["obs"]
+    space = ctx.action_space
+    m, p = space.size, len(meta["prototypes"])
+    for batch in (1, 5):
+        out = ctx.run(np.resize(vectors, (batch, *obs_shape)))
+        want = {
+            "action": ((batch,), np.int64) if space.discrete else ((batch, m), np.float32),
+            "action_values": ((batch, m), np.float32),
+            "similarities": ((batch, p), np.float32),
+        }
+        for name, (shape, dtype) in want.items():
+            if out[name].shape != shape or out[name].dtype != dtype:
+                problems.append(f"batch {batch}: {name} is {out[name].dtype}{list(out[name].shape)}, expected {np.dtype(dtype)}{list(shape)}")
+    return (not problems, "; ".join(problems) or "obs -> action, action_values, similarities; dynamic batch (1, 5)")
+
+
+def _test_vectors(ctx: _Context) -> Outcome:
+    v = ctx.vectors
+    out = ctx.run(v["obs"])
+    worst = 0.0
+    problems = []
+    for name in ("action_values", "similarities"):
+        diff = np.abs(out[name] - v[name])
+        worst = max(worst, float(diff.max()))
+        if not np.allclose(out[name], v[name], rtol=VECTOR_RTOL, atol=VECTOR_ATOL):
+            problems.append(f"{name} differ by up to {float(diff.max()):.3g}")
+    if ctx.action_space.discrete:
+        values = np.sort(v["action_values"], axis=1)
+        decided = values[:, -1] - values[:, -2] > TIE_MARGIN if values.shape[1] > 1 else np.ones(len(values), bool)
+        bad = int(np.sum((out["action"] != v["action"]) & decided))
+    else:
+        bad = int(np.sum(~np.all(np.isclose(out["action"], v["action"], rtol=VECTOR_RTOL, atol=VECTOR_ATOL), axis=1)))
+    if bad:
+        problems.append(f"{bad} actions differ")
+    measured = f"{len(v['obs'])} states, max |diff| {worst:.2g}" + (f"; {'; '.join(problems)}" if problems else "")
+    return (not problems, measured, f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|x|")
+
+
+def _prototypes(ctx: _Context) -> Outcome:
+    meta = ctx.meta
+    shape = tuple(meta["observation_space"]["shape"])
+    states = np.stack([np.load(ctx.path / p["state"], allow_pickle=False).astype(np.float32).reshape(shape) for p in meta["prototypes"]])
+    sims = ctx.run(states)["similarities"]
+    own = sims[np.arange(len(states)), np.arange(len(states))]
+    target = math.log(1.0 / meta["model"]["similarity_eps"])
+    gap = float(np.max(np.abs(own - target)))
+    return (gap <= SELF_SIMILARITY_TOL, f"{len(states)} prototypes: own similarity within {gap:.2g} of log(1/eps) = {target:.4f}", f"{SELF_SIMILARITY_TOL:g}")
+
+
+def _weights(ctx: _Context) -> Outcome:
+    from safetensors.numpy import load_file
+
+    w = {k: v.astype(np.float64) for k, v in load_file(str(ctx.path / WEIGHTS)).items()}
+    z = ctx.vectors["latents"].astype(np.float64)
+    h = np.einsum("bl,pld->bpd", z, w["heads.w1"]) + w["heads.b1"]
+    h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-5)
+    h = np.einsum("bpd,pde->bpe", np.maximum(h, 0.0), w["heads.w2"]) + w["heads.b2"]
+    d2 = np.sum((h - w["prototypes"]) ** 2, axis=-1)
+    eps = ctx.meta["model"]["similarity_eps"]
+    sims = np.log((d2 + 1.0) / (d2 + eps))
+    values = sims @ w["weights"].T
+    gap = max(float(np.max(np.abs(values - ctx.vectors["action_values"]))), float(np.max(np.abs(sims - ctx.vectors["similarities"]))))
+    return (gap <= WEIGHTS_TOL, f"weights.safetensors recomputes the test vectors within {gap:.2g}", f"{WEIGHTS_TOL:g}")
+
+
+def _action_space(ctx: _Context) -> Outcome:
+    obs = ctx.vectors["obs"]
+    rng = np.random.default_rng(0)
+    scale = np.maximum(np.abs(obs).max(axis=0), 1.0)
+    probes = np.concatenate([obs, obs + rng.normal(0.0, 0.5, obs.shape) * scale]).astype(np.float32)
+    actions = ctx.run(probes)["action"]
+    inside = ctx.action_space.contains(actions)
+    return (bool(inside.all()), f"{int(inside.sum())}/{len(inside)} actions (test and perturbed states) inside the action space")
+
+
+def _agent_checks(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int) -> list[Check]:
+    from pwconvert.agents import detect_format, load_black_box
+    from pwconvert.envs import make_env, spaces_of
+    from pwconvert.manifest import AgentSpec, EnvSpec
+    from pwconvert.rollout import run_episodes
+    from pwconvert.runtime import sha256_file
+
+    meta = ctx.meta
+    source = meta["source_agent"]
+    digest = sha256_file(agent)
+    checks = [Check("agent-source", digest == source["sha256"], f"{agent.name} sha256 {'matches' if digest == source['sha256'] else 'differs from'} the bundle's source agent")]
+    spec = EnvSpec(meta["env"]["id"], meta["env"].get("kwargs") or {})
+    observation, space = spaces_of(make_env(spec), spec)
+    black_box = load_black_box(agent, AgentSpec(format=detect_format(agent), head=None), observation, trust)
+
+    def bundle_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        return ctx.run(obs)["action"], {}
+
+    visited = run_episodes(spec, bundle_policy, seed=seed, episodes=episodes)
+    expected, _ = black_box.act(visited.obs, space)
+    recorded = meta["metrics"]["fidelity"]["test"]
+    if space.discrete:
+        accuracy = float(np.mean(visited.actions == expected))
+        ok, measured, tol = accuracy >= recorded - ACCURACY_DROP, f"accuracy {accuracy:.4f} on {len(visited)} fresh states", f">= {recorded - ACCURACY_DROP:.4f}"
+    else:
+        mse = float(np.mean((visited.actions - expected) ** 2))
+        bound = recorded * MSE_FACTOR + 1e-3
+        ok, measured, tol = mse <= bound, f"MSE {mse:.4g} on {len(visited)} fresh states", f"<= {bound:.4g}"
+    checks.append(Check("agent-fidelity", ok, measured, tol))
+    return checks
+
+
+BUNDLE_CHECKS: tuple[tuple[str, Callable[[_Context], Outcome]], ...] = (
+    ("schema", _schema),
+    ("sha256", _files),
+    ("onnx-checker", _onnx_check),
+    ("metadata", _metadata),
+    ("interface", _interface),
+    ("test-vectors", _test_vectors),
+    ("prototype-states", _prototypes),
+    ("weights", _weights),
+    ("action-space", _action_space),
+)
+
+
+def validate_bundle(path: Path, agent: Path | None = None, trust: bool = False, episodes: int = 10, seed: int = 2_000_000) -> Report:
+    """Run every check on the bundle at `path` (and, with `agent`, fidelity against it on fresh rollouts)."""
+    ctx = _Context(Path(path))
+    report = Report(Path(path))
+    for name, check in BUNDLE_CHECKS:
+        report.checks.append(_guarded(name, lambda: check(ctx)))
+    if agent is not None:
+        try:
+            report.checks.extend(_agent_checks(ctx, Path(agent), trust, episodes, seed))
+        except Exception as exc:  # noqa: BLE001 - reported as a failed check
+            report.checks.append(Check("agent-fidelity", False, f"could not run: {exc}"))
+    return report
+
+
+def _guarded(name: str, run: Callable[[], Outcome]) -> Check:
+    try:
+        passed, measured, *tolerance = run()
+        return Check(name, bool(passed), measured, *tolerance)
+    except Exception as exc:  # noqa: BLE001 - a broken bundle fails the check, it does not crash the gate
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return Check(name, False, f"could not run: {message}")

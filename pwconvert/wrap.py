@@ -1,0 +1,307 @@
+"""`pwconvert wrap`: black box + manifest -> a validated `NAME.pwnet/` bundle.
+
+load -> check the split on real states -> collect -> select prototypes -> train heads on cached latents ->
+export one ONNX graph and compare it with torch -> score it in the environment -> write, validate, move
+into place. Nothing is written under the output directory unless every step succeeds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pwconvert import BUNDLE_FORMAT_VERSION, __version__
+from pwconvert.agents import BlackBox, load_black_box
+from pwconvert.bundle import MODEL, BundleContents, slug, write_bundle
+from pwconvert.envs import can_render, make_env, spaces_of
+from pwconvert.errors import AgentError, ValidationFailed
+from pwconvert.export import ExportCheck, check_export, export_policy
+from pwconvert.manifest import Manifest, load_manifest
+from pwconvert.model import ExportedPolicy
+from pwconvert.modelcard import render_model_card
+from pwconvert.progress import Progress
+from pwconvert.prototypes import Prototype, check_manifest, prototype_image, select_prototypes
+from pwconvert.rollout import Trajectories, random_policy, run_episodes
+from pwconvert.runtime import make_session
+from pwconvert.spaces import ActionSpace
+from pwconvert.torch_onnx import OPSET
+from pwconvert.train import TrainResult, imitation_targets, split_rows, train_pwnet
+from pwconvert.validate import Report, validate_bundle
+
+SPLIT_PROBE_STATES = 256
+TEST_VECTOR_STATES = 64
+
+
+@dataclass
+class WrapResult:
+    bundle: Path
+    metric: str
+    fidelity: dict[str, float]
+    evaluation: dict[str, Any] | None
+    export: ExportCheck
+    validation: Report
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class _Stages:
+    """Wall time per stage, for the final table and `--profile`."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    values = np.asarray(values, dtype=np.float64)
+    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
+    return {"mean": float(np.mean(values)), "se": se}
+
+
+def wrap(
+    agent: str | Path,
+    manifest_path: str | Path,
+    out_dir: str | Path = "out",
+    seed: int | None = None,
+    trust: bool = False,
+    show_progress: bool = False,
+) -> WrapResult:
+    """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails."""
+    stage = _Stages()
+    manifest = load_manifest(manifest_path)
+    if seed is not None:
+        manifest = manifest.with_seed(seed)
+    env = make_env(manifest.env)
+    observation, action_space = spaces_of(env, manifest.env)
+    renders = can_render(env)
+    env.close()
+    check_manifest(manifest, observation, action_space)
+
+    with stage("load"):
+        black_box = load_black_box(agent, manifest.agent, observation, trust)
+        if black_box.output_size != action_space.size:
+            raise AgentError(
+                f"{black_box.path}: the agent's final layer '{black_box.head.name}' has {black_box.output_size} outputs but "
+                f"{manifest.env.id} has {action_space.size} actions. Check env.id, or name the right layer in agent.head."
+            )
+        probe = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES)
+        split_diff = black_box.verify_split(probe.obs, manifest.env.id)
+
+    with stage("collect"):
+        data = _collect(black_box, manifest, action_space, show_progress)
+    splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
+
+    with stage("select"):
+        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation)
+        prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
+    weights = np.zeros((action_space.size, len(prototypes)), np.float32)  # W' (M, P)
+    for j, proto in enumerate(prototypes):
+        weights[proto.action, j] = proto.spec.weight
+    activations = () if action_space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
+
+    with stage("train"):
+        trained = train_pwnet(
+            prototype_latents, weights, activations, data.extras["latents"], imitation_targets(data.actions, action_space),
+            splits, manifest.training, action_space, show_progress,
+        )
+    policy = ExportedPolicy(trained.model, action_space).eval()
+
+    with stage("export"):
+        model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape))
+        export_check = check_export(model, black_box, policy, data.obs[splits.test])
+
+    evaluation = None
+    if manifest.evaluation.episodes > 0:
+        with stage("evaluate"):
+            evaluation = _evaluate(model, black_box, manifest, action_space, show_progress)
+
+    with stage("bundle"):
+        meta = _bundle_meta(manifest, black_box, split_diff, data, splits, prototypes, action_space, observation, trained, export_check, evaluation)
+        contents = BundleContents(
+            name=manifest.name,
+            meta=meta,
+            model=model,
+            weights=_weights(trained, weights),
+            weights_metadata={"format": f"pwconvert-pwnet-{BUNDLE_FORMAT_VERSION}", "similarity_eps": repr(manifest.training.eps)},
+            test_vectors=_test_vectors(black_box, policy, data, splits, prototypes),
+            images={p["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name) for p, proto in zip(meta["prototypes"], prototypes)},
+            arrays={p["state"]: proto.state for p, proto in zip(meta["prototypes"], prototypes)},
+            model_card=render_model_card,
+        )
+        reports: list[Report] = []
+
+        def gate(staging: Path) -> None:
+            with stage("validate"):
+                reports.append(validate_bundle(staging))
+            if not reports[-1].passed:
+                raise ValidationFailed("the bundle pwconvert built fails its own validation, so it was not written:\n" + reports[-1].text())
+
+        final = write_bundle(Path(out_dir), contents, check=gate)
+    stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
+    reports[-1].path = final
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds)
+
+
+def _collect(black_box: BlackBox, manifest: Manifest, action_space: ActionSpace, show_progress: bool) -> Trajectories:
+    spec = manifest.data
+    total = spec.episodes if spec.episodes is not None else spec.steps
+    with Progress("collecting", total=total, enabled=show_progress) as bar:
+        return run_episodes(
+            manifest.env, lambda obs: black_box.act(obs, action_space), seed=spec.seed,
+            episodes=spec.episodes, steps=spec.steps, num_envs=spec.num_envs, progress=bar,
+        )
+
+
+def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, action_space: ActionSpace, show_progress: bool) -> dict[str, Any]:
+    """Reward of the exported graph and of the black box on the same fresh seeds, and fidelity where the graph goes."""
+    session = make_session(model.SerializeToString())
+    spec = manifest.evaluation
+    with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
+        ours = run_episodes(manifest.env, lambda obs: (session.run(["action"], {"obs": obs})[0], {}), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
+        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, action_space), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
+    expected, _ = black_box.act(ours.obs, action_space)
+    if action_space.discrete:
+        agreement = float(np.mean(ours.actions == expected))
+    else:
+        agreement = float(np.mean((ours.actions - expected) ** 2))
+    return {
+        "episodes": spec.episodes,
+        "seed": spec.seed,
+        "pwnet": _stats(ours.episode_returns),
+        "black_box": _stats(theirs.episode_returns),
+        "fidelity_on_visited": agreement,
+        "visited_states": len(ours),
+    }
+
+
+def _graph_metadata(manifest: Manifest, prototypes: list[Prototype], action_space: ActionSpace, obs_shape: tuple[int, ...]) -> dict[str, Any]:
+    return {
+        "env_id": manifest.env.id,
+        "observation_shape": list(obs_shape),
+        "action_space": action_space.to_json(),
+        "action_names": [a.name for a in manifest.actions],
+        "prototype_names": [p.spec.name for p in prototypes],
+        "prototype_actions": [p.action for p in prototypes],
+        "prototype_weights": [p.spec.weight for p in prototypes],
+        "similarity_eps": repr(manifest.training.eps),
+    }
+
+
+def _weights(trained: TrainResult, weights: np.ndarray) -> dict[str, np.ndarray]:
+    """Head weights, cached latent prototypes and W', re-loadable for fine-tuning."""
+    model = trained.model
+    tensors = {f"heads.{k}": v.detach().numpy() for k, v in model.heads.state_dict().items()}
+    tensors["prototypes"] = model.cached_prototypes.numpy()  # (P, D) p_ij
+    tensors["prototype_latents"] = model.prototype_latents.numpy()  # (P, L) f_enc(s_p)
+    tensors["weights"] = weights  # (M, P) W'
+    return tensors
+
+
+def _test_vectors(black_box: BlackBox, policy: ExportedPolicy, data: Trajectories, splits: Any, prototypes: list[Prototype]) -> dict[str, np.ndarray]:
+    """Held-out states and the prototype states, with the torch wrapper's outputs on them."""
+    picks = splits.test[np.linspace(0, len(splits.test) - 1, min(TEST_VECTOR_STATES, len(splits.test))).astype(int)]
+    obs = np.concatenate([data.obs[picks], np.stack([p.state for p in prototypes])]).astype(np.float32)
+    z = black_box.latents(obs)
+    with torch.no_grad():
+        action, values, sims = (t.numpy() for t in policy(torch.as_tensor(z)))
+    return {
+        "obs": obs,
+        "latents": z,
+        "action": action,
+        "action_values": values,
+        "similarities": sims,
+        "prototype_rows": np.arange(len(picks), len(obs)),
+    }
+
+
+def _bundle_meta(
+    manifest: Manifest, black_box: BlackBox, split_diff: float, data: Trajectories, splits: Any,
+    prototypes: list[Prototype], action_space: ActionSpace, observation: Any, trained: TrainResult,
+    export_check: ExportCheck, evaluation: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """bundle.json, without the file hashes (the bundle writer adds them)."""
+    actions = []
+    for i, spec in enumerate(manifest.actions):
+        entry: dict[str, Any] = {"name": spec.name}
+        if action_space.discrete:
+            entry.update(activation="softmax", value=i + action_space.start)
+        else:
+            entry.update(activation=spec.activation or "identity", low=float(action_space.low[i]) if np.isfinite(action_space.low[i]) else None,
+                         high=float(action_space.high[i]) if np.isfinite(action_space.high[i]) else None)
+        actions.append(entry)
+    protos = []
+    for j, proto in enumerate(prototypes):
+        stem = f"prototypes/{j:02d}-{slug(proto.spec.name)}"
+        row = proto.row
+        protos.append({
+            "name": proto.spec.name,
+            "action": proto.action,
+            "weight": proto.spec.weight,
+            "image": f"{stem}.png",
+            "state": f"{stem}.npy",
+            "selection": proto.spec.state.describe(),
+            "dataset_index": row,
+            "episode": None if row is None else int(data.episode[row]),
+            "step": None if row is None else int(data.step[row]),
+        })
+    eps = manifest.training.eps
+    return {
+        "pwconvert_bundle": BUNDLE_FORMAT_VERSION,
+        "pwconvert_version": __version__,
+        "name": manifest.name,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "source_agent": {
+            "file": black_box.path.name,
+            "format": black_box.format,
+            "sha256": black_box.sha256,
+            "head": black_box.head.name,
+            "latent_size": black_box.latent_size,
+            "split_check_max_abs_diff": split_diff,
+        },
+        "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs},
+        "observation_space": observation.to_json(),
+        "action_space": action_space.to_json(),
+        "actions": actions,
+        "prototypes": protos,
+        "model": {
+            "file": MODEL,
+            "opset": OPSET,
+            "input": {"name": "obs", "dtype": "float32", "shape": ["batch", *observation.shape]},
+            "outputs": {
+                "action": {"dtype": "int64" if action_space.discrete else "float32", "shape": ["batch"] if action_space.discrete else ["batch", action_space.size]},
+                "action_values": {"dtype": "float32", "shape": ["batch", action_space.size]},
+                "similarities": {"dtype": "float32", "shape": ["batch", len(prototypes)]},
+            },
+            "similarity_eps": eps,
+            "max_similarity": math.log(1.0 / eps),
+        },
+        "training": {**asdict(manifest.training), "best_epoch": trained.best_epoch, "seconds": round(trained.seconds, 3), "torch": torch.__version__},
+        "data": {
+            "episodes": int(len(data.episode_seeds)),
+            "states": len(data),
+            "seed": manifest.data.seed,
+            "num_envs": manifest.data.num_envs,
+            "split": {"unit": splits.unit, "train": len(splits.train), "val": len(splits.val), "test": len(splits.test)},
+            "black_box_return": _stats(data.episode_returns[data.episode_complete]) if data.episode_complete.any() else None,
+        },
+        "metrics": {
+            "fidelity": {"metric": trained.metric, **trained.fidelity},
+            "export": {"max_abs_diff": export_check.max_abs_diff, "states": export_check.states, "rtol": 1e-5, "atol": 1e-5},
+            "evaluation": evaluation,
+        },
+    }
