@@ -14,6 +14,7 @@ from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from pwconvert import __version__
@@ -35,7 +36,7 @@ def _fail(exc: PWConvertError) -> NoReturn:
     """Print the error as one paragraph and exit with its code (the traceback only with PWCONVERT_DEBUG)."""
     if os.environ.get("PWCONVERT_DEBUG"):
         raise exc
-    err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    err.print(f"[bold red]error:[/] {escape(str(exc))}", markup=True, highlight=False, soft_wrap=True)
     raise typer.Exit(exc.exit_code)
 
 
@@ -117,7 +118,7 @@ def validate(
     report = _run(lambda: validate_bundle(bundle, agent=agent, trust=trust_checkpoint, episodes=episodes))
     for line, check in zip(report.text().splitlines(), report.checks):
         out.print(line, style=None if check.passed else "bold red", highlight=False, soft_wrap=True, markup=False)
-    out.print(report.text().splitlines()[-1], style="green" if report.passed else "bold red", highlight=False, markup=False)
+    out.print(report.text().splitlines()[-1], style="green" if report.passed else "bold red", highlight=False, markup=False, soft_wrap=True)
     raise typer.Exit(0 if report.passed else 1)
 
 

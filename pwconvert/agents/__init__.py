@@ -5,6 +5,8 @@ from __future__ import annotations
 import zipfile
 from pathlib import Path
 
+import numpy as np
+
 from pwconvert.agents.blackbox import BlackBox, split_graph
 from pwconvert.agents.onnx_graph import LinearLayer
 from pwconvert.errors import AgentError
@@ -69,6 +71,7 @@ def load_black_box(path: str | Path, spec: AgentSpec, observation: ObservationSp
         raise AgentError(f"{path}: {found} checkpoints are not supported by this version of pwconvert; supported: {', '.join(SUPPORTED)}.")
     module = torch_agents.load_torchscript(path) if found == "torchscript" else torch_agents.load_pickled_module(path, trust)
     reference = torch_agents.module_reference(module, path)
-    graph = torch_agents.module_to_onnx(module, observation.shape, path)
-    encoder, head, layers = split_graph(graph, spec.head, path)
+    reference(np.zeros((2, *observation.shape), np.float32))  # a shape mismatch is reported here, plainly
+    model = torch_agents.module_to_onnx(module, observation.shape, path)
+    encoder, head, layers = split_graph(model, spec.head, path)
     return BlackBox(found, path, sha256_file(path), encoder, head, layers, reference)

@@ -89,13 +89,13 @@ class BlackBox:
         )
 
 
-def split_graph(graph: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
+def split_graph(model: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
     """Find the final linear layer (checking it against the manifest's agent.head) and cut out the encoder."""
-    layers = linear_layers(graph)
-    head = final_linear(graph)
+    layers = linear_layers(model)
+    head = final_linear(model)
     found = ", ".join(f"'{layer.name}' ({layer.shape})" for layer in layers) or "none"
     if head is None:
-        op, node = producer_of(graph, graph.output[0].name)
+        op, node = producer_of(model, model.graph.output[0].name)
         raise AgentError(
             f"{path}: the agent's output is produced by a {op} operation ('{node}'), not by a linear layer, so it "
             f"cannot be split as W f_enc(s) + b. Linear layers found: {found}. Make the agent's forward return the "
@@ -108,4 +108,4 @@ def split_graph(graph: onnx.ModelProto, head_name: str | None, path: Path) -> tu
             f"{path}: agent.head is '{head_name}', which {what}; the agent's output comes from '{head.name}' "
             f"({head.shape}). Linear layers found: {found}. Set agent.head to '{head.name}' or leave it null."
         )
-    return extract_encoder(graph, head.input), head, layers
+    return extract_encoder(model, head.input), head, layers

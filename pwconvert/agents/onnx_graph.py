@@ -115,11 +115,22 @@ def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
     else:
         inferred = onnx.shape_inference.infer_shapes(model)
         sub = onnx.utils.Extractor(inferred).extract_model(inputs, [latent])
-    sub.graph.node.append(helper.make_node("Identity", [latent], [LATENT], name="pwconvert_latent"))
+    if latent != LATENT:
+        _rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
+        sub.graph.node.append(helper.make_node("Identity", [latent], [LATENT], name="pwconvert_latent"))
     dims = [d.dim_param or d.dim_value for d in _value_type(model, latent)]
     del sub.graph.output[:]
     sub.graph.output.append(helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, ["batch", *dims[1:]] if dims else None))
     return sub
+
+
+def _rename_tensor(graph: onnx.GraphProto, old: str, new: str) -> None:
+    for node in graph.node:
+        node.input[:] = [new if x == old else x for x in node.input]
+        node.output[:] = [new if x == old else x for x in node.output]
+    for tensor in graph.initializer:
+        if tensor.name == old:
+            tensor.name = new
 
 
 def _value_type(model: onnx.ModelProto, name: str) -> list[onnx.TensorShapeProto.Dimension]:

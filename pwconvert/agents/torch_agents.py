@@ -20,7 +20,7 @@ def load_torchscript(path: Path) -> torch.nn.Module:
     try:
         module = torch.jit.load(str(path), map_location="cpu")
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError with varied messages
-        raise AgentError(f"{path}: looks like a TorchScript archive but torch.jit.load failed: {exc}. Re-save it with torch.jit.save.") from None
+        raise AgentError(f"{path}: looks like a TorchScript archive but torch.jit.load failed: {last_line(exc)}. Re-save it with torch.jit.save.") from None
     return module.eval()
 
 
@@ -43,7 +43,7 @@ def load_pickled_module(path: Path, trust: bool) -> torch.nn.Module:
                 "the agent's class on PYTHONPATH, or save the agent as TorchScript instead."
             ) from None
     except Exception as exc:  # noqa: BLE001 - corrupt archives raise RuntimeError and others
-        raise AgentError(f"{path}: torch.load failed: {exc}. Check that the file is complete and was written by torch.save.") from None
+        raise AgentError(f"{path}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from None
     if isinstance(obj, torch.nn.Module):
         return obj.eval()
     if isinstance(obj, dict) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
@@ -56,6 +56,20 @@ def load_pickled_module(path: Path, trust: bool) -> torch.nn.Module:
     raise AgentError(f"{path}: torch.load gave a {type(obj).__name__}, not an nn.Module. Save the agent module itself.")
 
 
+def last_line(exc: BaseException) -> str:
+    """The informative line of an exception; TorchScript errors carry a long serialized traceback first."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
+def _input_hint(module: torch.nn.Module) -> str:
+    for name, sub in module.named_modules():
+        weight = getattr(sub, "weight", None)
+        if isinstance(weight, torch.Tensor) and weight.ndim == 2 and getattr(sub, "original_name", type(sub).__name__) == "Linear":
+            return f" Its first linear layer '{name}' takes {weight.shape[1]} features."
+    return ""
+
+
 def module_reference(module: torch.nn.Module, path: Path):
     """The module's forward as numpy -> numpy, with errors that say what the agent returned."""
 
@@ -66,7 +80,8 @@ def module_reference(module: torch.nn.Module, path: Path):
             except Exception as exc:  # noqa: BLE001 - user code
                 raise AgentError(
                     f"{path}: the agent fails on a batch of observations of shape {tuple(obs.shape)} from the "
-                    f"manifest's environment: {exc}. Check that env.id is the environment it was trained on."
+                    f"environment: {last_line(exc)}.{_input_hint(module)} Check that env.id is the "
+                    "environment the agent was trained on."
                 ) from None
         if not isinstance(out, torch.Tensor):
             raise AgentError(
@@ -85,6 +100,6 @@ def module_to_onnx(module: torch.nn.Module, obs_shape: tuple[int, ...], path: Pa
         return export_module(module, example, "obs", ["output"])
     except RuntimeError as exc:
         raise AgentError(
-            f"{path}: the agent could not be exported to ONNX: {exc}. pwconvert needs a forward pass without "
-            "data-dependent Python control flow."
+            f"{path}: the agent could not be exported to ONNX: {last_line(exc)}. pwconvert needs a forward pass "
+            "that torch.export or the TorchScript exporter can follow (no data-dependent Python control flow)."
         ) from None

@@ -1,0 +1,70 @@
+"""Shared fixtures: the example agent and manifest, small agents in tmp_path, one wrapped example bundle."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from agents_for_tests import MLPAgent
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "cartpole"
+EXAMPLE_AGENT = EXAMPLE / "agent.pt"
+EXAMPLE_MANIFEST = EXAMPLE / "manifest.yaml"
+
+
+def write_manifest(path: Path, **overrides: object) -> Path:
+    """The example manifest with top-level keys replaced, written to `path`."""
+    data = yaml.safe_load(EXAMPLE_MANIFEST.read_text())
+    data.update(overrides)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def quick_manifest(path: Path, **overrides: object) -> Path:
+    """A fast CartPole manifest (few episodes and epochs) for tests that exercise the pipeline, not its quality."""
+    base = {
+        "data": {"episodes": 6, "seed": 0},
+        "training": {"prototype_size": 8, "epochs": 3, "batch_size": 256, "seed": 0},
+        "evaluation": {"episodes": 2},
+    }
+    base.update(overrides)
+    return write_manifest(path, **base)
+
+
+@pytest.fixture
+def torchscript_agent(tmp_path: Path) -> Path:
+    path = tmp_path / "mlp_script.pt"
+    torch.jit.script(MLPAgent().eval()).save(str(path))
+    return path
+
+
+@pytest.fixture
+def pickled_agent(tmp_path: Path) -> Path:
+    path = tmp_path / "mlp_pickled.pt"
+    torch.save(MLPAgent().eval(), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def example_wrap(tmp_path_factory: pytest.TempPathFactory):
+    """The README's main job: the example agent wrapped with its own manifest, unchanged (library call)."""
+    from pwconvert.wrap import wrap
+
+    out = tmp_path_factory.mktemp("example")
+    return wrap(EXAMPLE_AGENT, EXAMPLE_MANIFEST, out)
+
+
+@pytest.fixture
+def bundle_copy(example_wrap, tmp_path: Path) -> Path:
+    """A private copy of the example bundle, for tests that modify it."""
+    target = tmp_path / example_wrap.bundle.name
+    shutil.copytree(example_wrap.bundle, target)
+    return target

@@ -1,0 +1,105 @@
+"""End to end through the command line, and the errors a user sees."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
+from pwconvert.cli import app
+from pwconvert.errors import ExportError
+
+runner = CliRunner()
+
+
+def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
+    """The README's main job, then the bundle in onnxruntime against the black box on 30 seeded episodes."""
+    from pwconvert.agents import load_black_box
+    from pwconvert.envs import make_env, spaces_of
+    from pwconvert.manifest import load_manifest
+    from pwconvert.rollout import run_episodes
+    from pwconvert.runtime import Bundle
+
+    result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(EXAMPLE_MANIFEST), "-o", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    bundle_dir = tmp_path / "cartpole.pwnet"
+    assert f"bundle: {bundle_dir}" in result.output.replace("\n", "")
+    assert "held-out episodes" in result.output and "time: total" in result.output
+    assert runner.invoke(app, ["validate", str(bundle_dir)]).exit_code == 0
+
+    meta = json.loads((bundle_dir / "bundle.json").read_text())
+    assert meta["metrics"]["fidelity"]["test"] >= 0.985  # the paper: 98.69%
+    assert meta["metrics"]["export"]["max_abs_diff"]["similarities"] < 1e-3
+
+    manifest = load_manifest(EXAMPLE_MANIFEST)
+    bundle = Bundle.load(bundle_dir)
+    ours = run_episodes(manifest.env, lambda obs: (bundle.act(obs), {}), seed=500, episodes=30)
+    _, space = spaces_of(make_env(manifest.env), manifest.env)
+    black_box = load_black_box(EXAMPLE_AGENT, manifest.agent, bundle.observation_space)
+    theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, space), seed=500, episodes=30)
+    assert ours.mean_return()[0] >= 0.97 * theirs.mean_return()[0]
+    expected, _ = black_box.act(ours.obs, space)
+    assert np.mean(ours.actions == expected) >= 0.985
+
+
+def test_inspect_shows_the_split(torchscript_agent: Path) -> None:
+    result = runner.invoke(app, ["inspect", str(torchscript_agent), "--env", "CartPole-v1"])
+    assert result.exit_code == 0, result.output
+    for text in ("torchscript", "head (32 -> 2)", "latent size", "(4,)", "discrete"):
+        assert text in result.output
+
+
+def test_pickled_agent_needs_the_trust_flag(pickled_agent: Path, tmp_path: Path) -> None:
+    actions = [  # a random network may never choose one of the actions, so no class_mean here
+        {"name": "left", "prototypes": [{"name": "first state", "weight": 1.0, "state": {"index": 0}}]},
+        {"name": "right", "prototypes": [{"name": "second state", "weight": 1.0, "state": {"index": 1}}]},
+    ]
+    manifest = quick_manifest(tmp_path / "m.yaml", agent={"format": "auto", "head": None}, actions=actions)
+    out = tmp_path / "out"
+    refused = runner.invoke(app, ["wrap", str(pickled_agent), str(manifest), "-o", str(out), "--no-progress"])
+    assert refused.exit_code == 2
+    assert "--trust-checkpoint" in refused.output and "Traceback" not in refused.output
+    assert not out.exists()
+    trusted = runner.invoke(app, ["wrap", str(pickled_agent), str(manifest), "-o", str(out), "--trust-checkpoint", "--no-progress"])
+    assert trusted.exit_code == 0, trusted.output
+    assert (out / "cartpole.pwnet" / "model.onnx").is_file()
+
+
+def test_bad_manifest_is_one_paragraph_and_exit_2(tmp_path: Path) -> None:
+    manifest = quick_manifest(tmp_path / "m.yaml", training={"epochs": "ten"})
+    result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "m.yaml" in result.output and "training.epochs" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_failure_late_in_the_pipeline_leaves_no_bundle(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pwconvert.wrap as wrap_module
+
+    def broken(*args, **kwargs):
+        raise ExportError("the ONNX graph does not reproduce the torch wrapper (injected)")
+
+    monkeypatch.setattr(wrap_module, "check_export", broken)
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(quick_manifest(tmp_path / "m.yaml")), "-o", str(out), "--no-progress"])
+    assert result.exit_code == 2 and "injected" in result.output
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_seed_option_changes_the_data(tmp_path: Path) -> None:
+    manifest = quick_manifest(tmp_path / "m.yaml")
+    for seed in (1, 2):
+        result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(tmp_path / str(seed)), "--seed", str(seed), "--no-progress"])
+        assert result.exit_code == 0, result.output
+    first, second = (json.loads((tmp_path / s / "cartpole.pwnet" / "bundle.json").read_text()) for s in ("1", "2"))
+    assert first["data"]["seed"] == 1 and second["training"]["seed"] == 2
+    assert first["prototypes"][0]["dataset_index"] != second["prototypes"][0]["dataset_index"] or first["data"]["states"] != second["data"]["states"]
+
+
+def test_version() -> None:
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.startswith("pwconvert ")

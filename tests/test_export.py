@@ -1,0 +1,73 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+
+from pwconvert.agents import load_black_box
+from pwconvert.errors import ExportError
+from pwconvert.export import check_export, export_policy
+from pwconvert.manifest import AgentSpec
+from pwconvert.model import ExportedPolicy, PWNet
+from pwconvert.runtime import OUTPUTS, make_session
+from pwconvert.spaces import ActionSpace, ObservationSpace
+
+OBS4 = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf, np.float32))
+STATES = np.random.default_rng(1).normal(size=(200, 4)).astype(np.float32)
+SPACES = {
+    "discrete": (ActionSpace("discrete", 2), ()),
+    "box": (ActionSpace("box", 2, low=np.array([-1, 0], np.float32), high=np.array([1, 0.5], np.float32)), ("tanh", "relu")),
+}
+
+
+def _policy(black_box, space: ActionSpace, activations: tuple[str, ...]) -> ExportedPolicy:
+    torch.manual_seed(0)
+    z = black_box.latents(STATES[:3])
+    weights = torch.tensor([[1.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    net = PWNet(torch.as_tensor(z), weights, activations, 6, 1e-5)
+    return ExportedPolicy(net, space).eval()
+
+
+@pytest.mark.parametrize("kind", sorted(SPACES))
+def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent: Path, tmp_path: Path) -> None:
+    space, activations = SPACES[kind]
+    black_box = load_black_box(torchscript_agent, AgentSpec(), OBS4)
+    policy = _policy(black_box, space, activations)
+    model = export_policy(black_box, policy, {"action_names": ["a", "b"]})
+    check = check_export(model, black_box, policy, STATES)
+    assert check.states == 200 and check.action_mismatches == 0
+    assert max(check.max_abs_diff.values()) < 1e-4
+
+    path = tmp_path / "model.onnx"
+    onnx.save_model(model, str(path), save_as_external_data=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mlp_script.pt", "model.onnx"]
+    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert props["pwconvert_bundle"] == "1" and json.loads(props["action_names"]) == ["a", "b"]
+
+    session = make_session(path)
+    assert [i.name for i in session.get_inputs()] == ["obs"] and [o.name for o in session.get_outputs()] == list(OUTPUTS)
+    for batch in (1, 33):
+        action, values, sims = session.run(None, {"obs": STATES[:batch]})
+        assert values.shape == (batch, 2) and sims.shape == (batch, 3)
+        assert action.shape == ((batch,) if kind == "discrete" else (batch, 2))
+        assert action.dtype == (np.int64 if kind == "discrete" else np.float32)
+    # the latent prototypes are constants of the graph: no input but obs
+    assert len(session.get_inputs()) == 1
+
+
+def test_a_graph_that_differs_from_torch_is_refused(torchscript_agent: Path) -> None:
+    space, activations = SPACES["discrete"]
+    black_box = load_black_box(torchscript_agent, AgentSpec(), OBS4)
+    policy = _policy(black_box, space, activations)
+    model = export_policy(black_box, policy, {})
+    target = next(t for t in model.graph.initializer if t.name.startswith("pwnet/") and numpy_helper.to_array(t).size > 10)
+    values = numpy_helper.to_array(target).copy()
+    values += np.random.default_rng(0).normal(0.0, 0.05, values.shape).astype(values.dtype)  # not a constant shift: layer norm would cancel that
+    target.CopyFrom(numpy_helper.from_array(values, target.name))
+    with pytest.raises(ExportError, match=r"does not reproduce the torch wrapper on 200 held-out states.*No bundle was written"):
+        check_export(model, black_box, policy, STATES)

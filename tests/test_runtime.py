@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from pwconvert.errors import BundleError
+from pwconvert.runtime import Bundle
+
+
+def test_importing_the_runtime_loads_neither_torch_nor_gymnasium() -> None:
+    code = "import sys, pwconvert.runtime; print(sorted(m for m in ('torch', 'gymnasium', 'onnx', 'jsonschema') if m in sys.modules))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
+
+
+def test_act_and_run_agree_with_plain_onnxruntime(example_wrap) -> None:
+    bundle = Bundle.load(example_wrap.bundle)
+    obs = np.load(example_wrap.bundle / "test_vectors.npz")["obs"]
+    plain = ort.InferenceSession(str(example_wrap.bundle / "model.onnx")).run(None, {"obs": obs})
+    out = bundle.run(obs)
+    np.testing.assert_array_equal(out["action"], plain[0])
+    np.testing.assert_allclose(out["similarities"], plain[2], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(bundle.act(obs), plain[0])
+    single = bundle.act(obs[0])
+    assert isinstance(single, int) and single == plain[0][0]
+
+
+def test_explain_reads_the_decision_off_the_network(example_wrap) -> None:
+    bundle = Bundle.load(example_wrap.bundle)
+    assert [p.name for p in bundle.prototypes] == ["pole swinging left", "pole swinging right"]
+    for proto in bundle.prototypes:
+        why = bundle.explain(np.load(proto.state))
+        assert why.action == proto.action  # at its own state, a prototype decides for its own action
+        assert why.most_similar == proto and why.deciding == (proto,)
+        assert why.similarities[proto.index] == pytest.approx(np.log(1e5), abs=1e-3)
+        np.testing.assert_allclose(why.contributions, [p.weight for p in bundle.prototypes] * why.similarities)
+        assert proto.image.is_file()
+    obs = np.load(example_wrap.bundle / "test_vectors.npz")["obs"][5]
+    why = bundle.explain(obs)
+    assert why.action == int(np.argmax(why.action_values))
+    assert why.deciding[0].action == why.action
+
+
+def test_wrong_observation_shape_is_a_clear_error(example_wrap) -> None:
+    bundle = Bundle.load(example_wrap.bundle)
+    with pytest.raises(ValueError, match=r"observation has shape \(3,\); this bundle takes \(4,\)"):
+        bundle.act(np.zeros(3))
+    with pytest.raises(ValueError, match="explain takes one observation"):
+        bundle.explain(np.zeros((2, 4)))
+
+
+def test_a_modified_model_is_refused(bundle_copy: Path) -> None:
+    model = bundle_copy / "model.onnx"
+    model.write_bytes(model.read_bytes() + b"\x00")
+    with pytest.raises(BundleError, match="different from the sha256 recorded in bundle.json"):
+        Bundle.load(bundle_copy)
+
+
+def test_not_a_bundle(tmp_path: Path) -> None:
+    with pytest.raises(BundleError, match="not a pwconvert bundle"):
+        Bundle.load(tmp_path)

@@ -1,0 +1,82 @@
+from __future__ import annotations
+
+import numpy as np
+
+from pwconvert.manifest import TrainingConfig
+from pwconvert.spaces import ActionSpace
+from pwconvert.train import imitation_targets, split_rows, train_pwnet
+
+DISCRETE = ActionSpace("discrete", 3)
+BOX = ActionSpace("box", 1, low=np.array([-1.0], np.float32), high=np.array([1.0], np.float32))
+
+
+def test_split_by_episode_is_disjoint_and_complete() -> None:
+    episode = np.repeat(np.arange(30), 10)
+    s = split_rows(episode, holdout=0.2, validation=0.1, seed=0)
+    assert s.unit == "episode"
+    rows = np.concatenate([s.train, s.val, s.test])
+    assert sorted(rows.tolist()) == list(range(300))
+    assert len(np.unique(episode[s.test])) == 6 and len(np.unique(episode[s.val])) == 3
+    assert not set(episode[s.test]) & set(episode[s.train])
+    assert split_rows(episode, 0.2, 0.1, seed=0).test.tolist() == s.test.tolist()
+    assert split_rows(episode, 0.2, 0.1, seed=1).test.tolist() != s.test.tolist()
+
+
+def test_few_episodes_split_into_blocks() -> None:
+    s = split_rows(np.zeros(1000, int), holdout=0.2, validation=0.1, seed=0)
+    assert s.unit == "block" and len(s.test) == 200 and len(s.val) == 100 and len(s.train) == 700
+
+
+def test_no_validation_keeps_the_last_epoch() -> None:
+    s = split_rows(np.repeat(np.arange(10), 5), holdout=0.2, validation=0.0, seed=0)
+    assert len(s.val) == 0
+
+
+def _clusters(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 3, n)
+    centres = rng.normal(size=(3, 16)) * 3
+    return (centres[labels] + rng.normal(size=(n, 16))).astype(np.float32), labels
+
+
+def _fit(latents: np.ndarray, targets: np.ndarray, space: ActionSpace, activations=(), seed: int = 0, epochs: int = 8):
+    episode = np.repeat(np.arange(len(latents) // 100), 100)
+    splits = split_rows(episode, 0.2, 0.1, seed)
+    if space.discrete:  # one prototype per action: its first training state
+        protos = np.stack([latents[splits.train][targets[splits.train] == a][0] for a in range(space.size)])
+    else:  # a +1 and a -1 prototype for the single dimension
+        protos = latents[:2]
+    weights = np.eye(space.size, dtype=np.float32) if space.discrete else np.array([[1.0, -1.0]], np.float32)
+    config = TrainingConfig(prototype_size=8, epochs=epochs, batch_size=128, seed=seed)
+    return train_pwnet(protos, weights, activations, latents, targets, splits, config, space)
+
+
+def test_training_imitates_a_discrete_black_box() -> None:
+    z, labels = _clusters()
+    result = _fit(z, imitation_targets(labels, DISCRETE), DISCRETE)
+    assert result.metric == "accuracy"
+    assert result.fidelity["test"] > 0.97 and result.fidelity["train"] > 0.97
+    assert 1 <= result.best_epoch <= 8 and len(result.history) == 8
+    assert result.model.cached_prototypes is not None
+
+
+def test_training_is_deterministic_under_its_seed() -> None:
+    z, labels = _clusters()
+    a = _fit(z, labels, DISCRETE, seed=4, epochs=2)
+    b = _fit(z, labels, DISCRETE, seed=4, epochs=2)
+    assert a.history == b.history
+    np.testing.assert_array_equal(a.model.heads.w1.detach().numpy(), b.model.heads.w1.detach().numpy())
+
+
+def test_training_imitates_a_continuous_black_box() -> None:
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(3000, 8)).astype(np.float32)
+    target = np.tanh(z[:, :1] - 0.5 * z[:, 1:2]).astype(np.float32)
+    result = _fit(z, imitation_targets(target, BOX), BOX, activations=("tanh",), epochs=10)
+    assert result.metric == "mse"
+    assert result.fidelity["test"] < 0.1 * float(np.var(target))
+
+
+def test_discrete_targets_are_action_indices() -> None:
+    assert imitation_targets(np.array([3, 4, 5]), ActionSpace("discrete", 3, start=3)).tolist() == [0, 1, 2]
+    assert imitation_targets(np.array([[0.5]], np.float64), BOX).dtype == np.float32

@@ -1,0 +1,133 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import numpy_helper
+from typer.testing import CliRunner
+
+from agents_for_tests import MLPAgent
+from conftest import EXAMPLE_AGENT
+from pwconvert.bundle import file_hashes
+from pwconvert.cli import app
+from pwconvert.validate import validate_bundle
+
+runner = CliRunner()
+
+
+def _failed(path: Path) -> dict[str, str]:
+    return {c.name: c.measured for c in validate_bundle(path).checks if not c.passed}
+
+
+def _rehash(path: Path) -> None:
+    """What a careless tamperer does: update the hashes so that only the deeper checks can notice."""
+    meta = json.loads((path / "bundle.json").read_text())
+    meta["files"] = file_hashes(path)
+    (path / "bundle.json").write_text(json.dumps(meta))
+
+
+def test_the_example_bundle_passes_every_check(example_wrap) -> None:
+    report = validate_bundle(example_wrap.bundle)
+    assert report.passed, report.text()
+    assert [c.name for c in report.checks] == [
+        "schema", "sha256", "onnx-checker", "metadata", "interface", "test-vectors", "prototype-states", "weights", "action-space",
+    ]
+    assert all(c.line().startswith("PASS") for c in report.checks)
+
+
+def test_cli_prints_one_line_per_check_and_exits_0(example_wrap) -> None:
+    result = runner.invoke(app, ["validate", str(example_wrap.bundle)])
+    assert result.exit_code == 0, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 10 and lines[-1].endswith("bundle is valid")
+    assert "test-vectors" in lines[5] and "tolerance" in lines[5]
+
+
+def test_a_changed_prototype_image_fails_the_hash_check(bundle_copy: Path) -> None:
+    image = next((bundle_copy / "prototypes").glob("*.png"))
+    image.write_bytes(image.read_bytes() + b"x")
+    failed = _failed(bundle_copy)
+    assert set(failed) == {"sha256"} and f"{image.relative_to(bundle_copy).as_posix()}: sha256 differs" in failed["sha256"]
+    result = runner.invoke(app, ["validate", str(bundle_copy)])
+    assert result.exit_code == 1 and "FAIL  sha256" in result.output and "1 check(s) failed" in result.output
+
+
+def test_an_added_file_fails(bundle_copy: Path) -> None:
+    (bundle_copy / "extra.onnx").write_bytes(b"payload")
+    assert "extra.onnx: not listed in bundle.json" in _failed(bundle_copy)["sha256"]
+
+
+def test_altered_weights_in_the_graph_are_caught_even_after_rehashing(bundle_copy: Path) -> None:
+    model = onnx.load(str(bundle_copy / "model.onnx"))
+    tensor = next(t for t in model.graph.initializer if t.name.endswith("heads.w2"))
+    values = numpy_helper.to_array(tensor).copy()
+    values += np.random.default_rng(0).normal(0, 0.1, values.shape).astype(np.float32)
+    tensor.CopyFrom(numpy_helper.from_array(values, tensor.name))
+    onnx.save_model(model, str(bundle_copy / "model.onnx"))
+    _rehash(bundle_copy)
+    failed = _failed(bundle_copy)
+    assert set(failed) == {"test-vectors", "prototype-states"}
+
+
+def test_weights_file_that_disagrees_with_the_graph_is_caught(bundle_copy: Path) -> None:
+    from safetensors.numpy import load_file, save_file
+
+    tensors = load_file(str(bundle_copy / "weights.safetensors"))
+    tensors["prototypes"] = tensors["prototypes"] + 0.5
+    save_file(tensors, str(bundle_copy / "weights.safetensors"))
+    _rehash(bundle_copy)
+    assert set(_failed(bundle_copy)) == {"weights"}
+
+
+def test_a_changed_weight_in_bundle_json_is_caught(bundle_copy: Path) -> None:
+    meta = json.loads((bundle_copy / "bundle.json").read_text())
+    meta["prototypes"][0]["weight"] = -1.0
+    (bundle_copy / "bundle.json").write_text(json.dumps(meta))
+    failed = _failed(bundle_copy)
+    assert set(failed) == {"metadata"} and "prototype_weights" in failed["metadata"]
+
+
+def test_a_broken_bundle_json_fails_every_check_without_crashing(bundle_copy: Path) -> None:
+    (bundle_copy / "bundle.json").write_text("{not json")
+    report = validate_bundle(bundle_copy)
+    assert not report.passed
+    assert all("not valid JSON" in c.measured for c in report.failures() if c.name in ("schema", "sha256", "metadata"))
+    result = runner.invoke(app, ["validate", str(bundle_copy)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+
+
+def test_a_missing_model_fails(bundle_copy: Path) -> None:
+    (bundle_copy / "model.onnx").unlink()
+    failed = _failed(bundle_copy)
+    assert "model.onnx: missing" in failed["sha256"] and "onnx-checker" in failed
+
+
+def test_a_path_that_is_not_a_bundle_exits_2(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["validate", str(tmp_path / "nowhere.pwnet")])
+    assert result.exit_code == 2 and "no such bundle directory" in result.output
+
+
+def test_agent_check_passes_for_the_source_agent(example_wrap) -> None:
+    report = validate_bundle(example_wrap.bundle, agent=EXAMPLE_AGENT, episodes=3)
+    assert report.passed, report.text()
+    fidelity = next(c for c in report.checks if c.name == "agent-fidelity")
+    assert "fresh states" in fidelity.measured and fidelity.tolerance.startswith(">=")
+
+
+def test_agent_check_fails_for_another_agent(example_wrap, tmp_path: Path) -> None:
+    import torch
+
+    other = tmp_path / "other.pt"
+    torch.jit.script(MLPAgent(seed=5).eval()).save(str(other))
+    report = validate_bundle(example_wrap.bundle, agent=other, episodes=2)
+    failed = {c.name for c in report.failures()}
+    assert failed == {"agent-source", "agent-fidelity"}
+
+
+@pytest.mark.parametrize("flag", ["--agent"])
+def test_cli_agent_option_missing_file_exits_2(example_wrap, tmp_path: Path, flag: str) -> None:
+    result = runner.invoke(app, ["validate", str(example_wrap.bundle), flag, str(tmp_path / "missing.pt")])
+    assert result.exit_code == 2 and "file not found" in result.output
