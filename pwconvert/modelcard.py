@@ -72,7 +72,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
     lines += [
         "## Fidelity and reward",
         "",
-        f"| measure | value |",
+        "| measure | value |",
         "|---|---|",
         f"| {metric} vs black box, held-out episodes | {_fidelity(fid.get('test'), metric)} |",
         f"| {metric} vs black box, training episodes | {_fidelity(fid.get('train'), metric)} |",

@@ -141,7 +141,7 @@ def run_episodes(
 
 
 def random_policy(action_space: ActionSpace, seed: int) -> Policy:
-    """Uniformly random actions (a Box side without bounds draws from a unit normal), seeded."""
+    """Uniformly random actions, seeded; an unbounded side of a Box draws from [-1, 1] instead."""
     rng = np.random.default_rng(seed)
 
     def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -6,6 +6,7 @@ unreadable graph) fails with the reason rather than stopping the others.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ MSE_FACTOR = 2.0
 """--agent: fresh-rollout MSE may be this many times the recorded held-out MSE (plus 1e-3)."""
 
 
-Outcome = tuple  # (passed, measured[, tolerance])
+Outcome = tuple[Any, ...]  # (passed, measured[, tolerance]) of one check
 
 
 @dataclass
@@ -79,6 +80,12 @@ class _Context:
         return self._get("meta", lambda: read_meta(self.path))
 
     @property
+    def model(self) -> Any:
+        import onnx
+
+        return self._get("model", lambda: onnx.load(str(self.path / MODEL), load_external_data=False))
+
+    @property
     def session(self) -> Any:
         return self._get("session", lambda: make_session(self.path / MODEL))
 
@@ -116,20 +123,14 @@ def _files(ctx: _Context) -> Outcome:
 def _onnx_check(ctx: _Context) -> Outcome:
     import onnx
 
-    model = onnx.load(str(ctx.path / MODEL), load_external_data=False)
+    model = ctx.model
     external = [t.name for t in model.graph.initializer if t.data_location == onnx.TensorProto.EXTERNAL]
     onnx.checker.check_model(model, full_check=True)
-    ctx._cache["onnx"] = model
     return (not external, f"external data in {external}" if external else "full check passed, one file, no external data")
 
 
 def _metadata(ctx: _Context) -> Outcome:
-    import json
-
-    import onnx
-
-    model = ctx._cache.get("onnx") or onnx.load(str(ctx.path / MODEL), load_external_data=False)
-    props = {p.key: p.value for p in model.metadata_props}
+    props = {p.key: p.value for p in ctx.model.metadata_props}
     meta = ctx.meta
     expected = {
         "pwconvert_bundle": str(meta["pwconvert_bundle"]),

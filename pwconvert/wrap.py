@@ -24,7 +24,7 @@ from pwconvert.agents import BlackBox, load_black_box
 from pwconvert.bundle import MODEL, BundleContents, slug, write_bundle
 from pwconvert.envs import can_render, make_env, spaces_of
 from pwconvert.errors import AgentError, ValidationFailed
-from pwconvert.export import ExportCheck, check_export, export_policy
+from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL, ExportCheck, check_export, export_policy
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.model import ExportedPolicy
 from pwconvert.modelcard import render_model_card
@@ -32,9 +32,9 @@ from pwconvert.progress import Progress
 from pwconvert.prototypes import Prototype, check_manifest, prototype_image, select_prototypes
 from pwconvert.rollout import Trajectories, random_policy, run_episodes
 from pwconvert.runtime import make_session
-from pwconvert.spaces import ActionSpace
+from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
-from pwconvert.train import TrainResult, imitation_targets, split_rows, train_pwnet
+from pwconvert.train import Splits, TrainResult, imitation_targets, split_rows, train_pwnet
 from pwconvert.validate import Report, validate_bundle
 
 SPLIT_PROBE_STATES = 256
@@ -73,6 +73,25 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     return {"mean": float(np.mean(values)), "se": se}
 
 
+@dataclass
+class _Run:
+    """What the stages have produced so far; the bundle is built from it."""
+
+    manifest: Manifest
+    observation: ObservationSpace
+    action_space: ActionSpace
+    black_box: BlackBox
+    split_diff: float
+    data: Trajectories
+    splits: Splits
+    prototypes: list[Prototype]
+    weights: np.ndarray  # W' (M, P)
+    trained: TrainResult
+    policy: ExportedPolicy
+    export_check: ExportCheck
+    evaluation: dict[str, Any] | None
+
+
 def wrap(
     agent: str | Path,
     manifest_path: str | Path,
@@ -94,13 +113,7 @@ def wrap(
 
     with stage("load"):
         black_box = load_black_box(agent, manifest.agent, observation, trust)
-        if black_box.output_size != action_space.size:
-            raise AgentError(
-                f"{black_box.path}: the agent's final layer '{black_box.head.name}' has {black_box.output_size} outputs but "
-                f"{manifest.env.id} has {action_space.size} actions. Check env.id, or name the right layer in agent.head."
-            )
-        probe = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES)
-        split_diff = black_box.verify_split(probe.obs, manifest.env.id)
+        split_diff = _check_against_env(black_box, manifest, action_space)
 
     with stage("collect"):
         data = _collect(black_box, manifest, action_space, show_progress)
@@ -130,17 +143,21 @@ def wrap(
         with stage("evaluate"):
             evaluation = _evaluate(model, black_box, manifest, action_space, show_progress)
 
+    run = _Run(manifest, observation, action_space, black_box, split_diff, data, splits, prototypes, weights, trained, policy, export_check, evaluation)
     with stage("bundle"):
-        meta = _bundle_meta(manifest, black_box, split_diff, data, splits, prototypes, action_space, observation, trained, export_check, evaluation)
+        meta = _bundle_meta(run)
         contents = BundleContents(
             name=manifest.name,
             meta=meta,
             model=model,
-            weights=_weights(trained, weights),
+            weights=_weights(run),
             weights_metadata={"format": f"pwconvert-pwnet-{BUNDLE_FORMAT_VERSION}", "similarity_eps": repr(manifest.training.eps)},
-            test_vectors=_test_vectors(black_box, policy, data, splits, prototypes),
-            images={p["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name) for p, proto in zip(meta["prototypes"], prototypes)},
-            arrays={p["state"]: proto.state for p, proto in zip(meta["prototypes"], prototypes)},
+            test_vectors=_test_vectors(run),
+            images={
+                entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
+                for entry, proto in zip(meta["prototypes"], prototypes)
+            },
+            arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
             model_card=render_model_card,
         )
         reports: list[Report] = []
@@ -155,6 +172,17 @@ def wrap(
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds)
+
+
+def _check_against_env(black_box: BlackBox, manifest: Manifest, action_space: ActionSpace) -> float:
+    """The head must have one output per action, and the split must hold on real (random-policy) states."""
+    if black_box.output_size != action_space.size:
+        raise AgentError(
+            f"{black_box.path}: the agent's final layer '{black_box.head.name}' has {black_box.output_size} outputs but "
+            f"{manifest.env.id} has {action_space.size} actions. Check env.id, or name the right layer in agent.head."
+        )
+    probe = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES)
+    return black_box.verify_split(probe.obs, manifest.env.id)
 
 
 def _collect(black_box: BlackBox, manifest: Manifest, action_space: ActionSpace, show_progress: bool) -> Trajectories:
@@ -202,23 +230,24 @@ def _graph_metadata(manifest: Manifest, prototypes: list[Prototype], action_spac
     }
 
 
-def _weights(trained: TrainResult, weights: np.ndarray) -> dict[str, np.ndarray]:
+def _weights(run: _Run) -> dict[str, np.ndarray]:
     """Head weights, cached latent prototypes and W', re-loadable for fine-tuning."""
-    model = trained.model
+    model = run.trained.model
     tensors = {f"heads.{k}": v.detach().numpy() for k, v in model.heads.state_dict().items()}
     tensors["prototypes"] = model.cached_prototypes.numpy()  # (P, D) p_ij
     tensors["prototype_latents"] = model.prototype_latents.numpy()  # (P, L) f_enc(s_p)
-    tensors["weights"] = weights  # (M, P) W'
+    tensors["weights"] = run.weights  # (M, P) W'
     return tensors
 
 
-def _test_vectors(black_box: BlackBox, policy: ExportedPolicy, data: Trajectories, splits: Any, prototypes: list[Prototype]) -> dict[str, np.ndarray]:
+def _test_vectors(run: _Run) -> dict[str, np.ndarray]:
     """Held-out states and the prototype states, with the torch wrapper's outputs on them."""
-    picks = splits.test[np.linspace(0, len(splits.test) - 1, min(TEST_VECTOR_STATES, len(splits.test))).astype(int)]
-    obs = np.concatenate([data.obs[picks], np.stack([p.state for p in prototypes])]).astype(np.float32)
-    z = black_box.latents(obs)
+    test = run.splits.test
+    picks = test[np.linspace(0, len(test) - 1, min(TEST_VECTOR_STATES, len(test))).astype(int)]
+    obs = np.concatenate([run.data.obs[picks], np.stack([p.state for p in run.prototypes])]).astype(np.float32)
+    z = run.black_box.latents(obs)
     with torch.no_grad():
-        action, values, sims = (t.numpy() for t in policy(torch.as_tensor(z)))
+        action, values, sims = (t.numpy() for t in run.policy(torch.as_tensor(z)))
     return {
         "obs": obs,
         "latents": z,
@@ -229,23 +258,20 @@ def _test_vectors(black_box: BlackBox, policy: ExportedPolicy, data: Trajectorie
     }
 
 
-def _bundle_meta(
-    manifest: Manifest, black_box: BlackBox, split_diff: float, data: Trajectories, splits: Any,
-    prototypes: list[Prototype], action_space: ActionSpace, observation: Any, trained: TrainResult,
-    export_check: ExportCheck, evaluation: dict[str, Any] | None,
-) -> dict[str, Any]:
+def _bundle_meta(run: _Run) -> dict[str, Any]:
     """bundle.json, without the file hashes (the bundle writer adds them)."""
+    manifest, data, action_space, black_box = run.manifest, run.data, run.action_space, run.black_box
     actions = []
     for i, spec in enumerate(manifest.actions):
         entry: dict[str, Any] = {"name": spec.name}
         if action_space.discrete:
             entry.update(activation="softmax", value=i + action_space.start)
         else:
-            entry.update(activation=spec.activation or "identity", low=float(action_space.low[i]) if np.isfinite(action_space.low[i]) else None,
-                         high=float(action_space.high[i]) if np.isfinite(action_space.high[i]) else None)
+            bounds = action_space.to_json()
+            entry.update(activation=spec.activation or "identity", low=bounds["low"][i], high=bounds["high"][i])
         actions.append(entry)
     protos = []
-    for j, proto in enumerate(prototypes):
+    for j, proto in enumerate(run.prototypes):
         stem = f"prototypes/{j:02d}-{slug(proto.spec.name)}"
         row = proto.row
         protos.append({
@@ -271,37 +297,37 @@ def _bundle_meta(
             "sha256": black_box.sha256,
             "head": black_box.head.name,
             "latent_size": black_box.latent_size,
-            "split_check_max_abs_diff": split_diff,
+            "split_check_max_abs_diff": run.split_diff,
         },
         "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs},
-        "observation_space": observation.to_json(),
+        "observation_space": run.observation.to_json(),
         "action_space": action_space.to_json(),
         "actions": actions,
         "prototypes": protos,
         "model": {
             "file": MODEL,
             "opset": OPSET,
-            "input": {"name": "obs", "dtype": "float32", "shape": ["batch", *observation.shape]},
+            "input": {"name": "obs", "dtype": "float32", "shape": ["batch", *run.observation.shape]},
             "outputs": {
                 "action": {"dtype": "int64" if action_space.discrete else "float32", "shape": ["batch"] if action_space.discrete else ["batch", action_space.size]},
                 "action_values": {"dtype": "float32", "shape": ["batch", action_space.size]},
-                "similarities": {"dtype": "float32", "shape": ["batch", len(prototypes)]},
+                "similarities": {"dtype": "float32", "shape": ["batch", len(run.prototypes)]},
             },
             "similarity_eps": eps,
             "max_similarity": math.log(1.0 / eps),
         },
-        "training": {**asdict(manifest.training), "best_epoch": trained.best_epoch, "seconds": round(trained.seconds, 3), "torch": torch.__version__},
+        "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "seconds": round(run.trained.seconds, 3), "torch": torch.__version__},
         "data": {
             "episodes": int(len(data.episode_seeds)),
             "states": len(data),
             "seed": manifest.data.seed,
             "num_envs": manifest.data.num_envs,
-            "split": {"unit": splits.unit, "train": len(splits.train), "val": len(splits.val), "test": len(splits.test)},
+            "split": {"unit": run.splits.unit, "train": len(run.splits.train), "val": len(run.splits.val), "test": len(run.splits.test)},
             "black_box_return": _stats(data.episode_returns[data.episode_complete]) if data.episode_complete.any() else None,
         },
         "metrics": {
-            "fidelity": {"metric": trained.metric, **trained.fidelity},
-            "export": {"max_abs_diff": export_check.max_abs_diff, "states": export_check.states, "rtol": 1e-5, "atol": 1e-5},
-            "evaluation": evaluation,
+            "fidelity": {"metric": run.trained.metric, **run.trained.fidelity},
+            "export": {"max_abs_diff": run.export_check.max_abs_diff, "states": run.export_check.states, "rtol": EXPORT_RTOL, "atol": EXPORT_ATOL},
+            "evaluation": run.evaluation,
         },
     }

@@ -103,3 +103,43 @@ def test_seed_option_changes_the_data(tmp_path: Path) -> None:
 def test_version() -> None:
     result = runner.invoke(app, ["--version"])
     assert result.exit_code == 0 and result.output.startswith("pwconvert ")
+
+
+def test_continuous_actions_end_to_end(tmp_path: Path) -> None:
+    """Pendulum-v1 (Box action in [-2, 2]): ideal +/- prototypes, clipping inside the graph, MSE fidelity."""
+    import torch
+
+    from agents_for_tests import MLPAgent
+    from pwconvert.runtime import Bundle
+
+    agent = tmp_path / "pendulum.pt"
+    torch.jit.script(MLPAgent(n_in=3, n_out=1, seed=2).eval()).save(str(agent))
+    manifest = quick_manifest(
+        tmp_path / "pendulum.yaml",
+        name="pendulum",
+        env={"id": "Pendulum-v1"},
+        agent={"format": "torchscript", "head": None},
+        data={"episodes": 5, "seed": 0},
+        actions=[{
+            "name": "torque",
+            "activation": "identity",
+            "prototypes": [
+                {"name": "push clockwise", "weight": 1.0, "state": {"ideal": [2.0]}},
+                {"name": "push anticlockwise", "weight": -1.0, "state": {"ideal": [-2.0]}},
+            ],
+        }],
+        training={"prototype_size": 8, "epochs": 5, "batch_size": 64, "seed": 0},
+    )
+    result = runner.invoke(app, ["wrap", str(agent), str(manifest), "-o", str(tmp_path / "out"), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    bundle_dir = tmp_path / "out" / "pendulum.pwnet"
+    assert runner.invoke(app, ["validate", str(bundle_dir)]).exit_code == 0
+    meta = json.loads((bundle_dir / "bundle.json").read_text())
+    assert meta["metrics"]["fidelity"]["metric"] == "mse"
+    assert meta["actions"][0] == {"name": "torque", "activation": "identity", "low": -2.0, "high": 2.0}
+    bundle = Bundle.load(bundle_dir)
+    far = np.array([[1.0, 0.0, 40.0], [-1.0, 0.0, -40.0]], np.float32)  # far outside the data: still clipped
+    actions = bundle.act(far)
+    assert actions.shape == (2, 1) and actions.dtype == np.float32 and np.all(np.abs(actions) <= 2.0)
+    why = bundle.explain(far[0])
+    assert len(why.deciding) == 1 and why.deciding[0].action == 0
