@@ -78,6 +78,8 @@ def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[st
 @dataclass(frozen=True)
 class ExportCheck:
     max_abs_diff: dict[str, float]
+    tolerance_used: float
+    """max |onnx - torch| / (atol + rtol * |torch|) over the compared outputs: below 1 passes."""
     action_mismatches: int
     states: int
 
@@ -89,9 +91,11 @@ def check_export(model: onnx.ModelProto, black_box: BlackBox, policy: ExportedPo
     z = black_box.latents(obs)  # same batch as above, so both sides see identical latents
     with torch.no_grad():
         expected = dict(zip(OUTPUTS, (t.numpy() for t in policy(torch.as_tensor(z)))))
-    diffs, problems = {}, []
+    diffs, problems, used = {}, [], 0.0
     for name in ("action_values", "similarities"):
-        diffs[name] = float(np.max(np.abs(got[name] - expected[name])))
+        gap = np.abs(got[name] - expected[name])
+        diffs[name] = float(gap.max())
+        used = max(used, float(np.max(gap / (EXPORT_ATOL + EXPORT_RTOL * np.abs(expected[name])))))
         if not np.allclose(got[name], expected[name], rtol=EXPORT_RTOL, atol=EXPORT_ATOL):
             problems.append(f"{name} differ by up to {diffs[name]:.3g}")
     if policy.discrete:
@@ -108,4 +112,4 @@ def check_export(model: onnx.ModelProto, black_box: BlackBox, policy: ExportedPo
             f"the ONNX graph does not reproduce the torch wrapper on {len(obs)} held-out states: {'; '.join(problems)} "
             f"(tolerance rtol {EXPORT_RTOL:g}, atol {EXPORT_ATOL:g}). No bundle was written. Please report this with the agent."
         )
-    return ExportCheck(diffs, mismatches, len(obs))
+    return ExportCheck(diffs, used, mismatches, len(obs))

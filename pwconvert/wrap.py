@@ -327,7 +327,13 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         },
         "metrics": {
             "fidelity": {"metric": run.trained.metric, **run.trained.fidelity},
-            "export": {"max_abs_diff": run.export_check.max_abs_diff, "states": run.export_check.states, "rtol": EXPORT_RTOL, "atol": EXPORT_ATOL},
+            "export": {
+                "max_abs_diff": run.export_check.max_abs_diff,
+                "tolerance_used": run.export_check.tolerance_used,
+                "states": run.export_check.states,
+                "rtol": EXPORT_RTOL,
+                "atol": EXPORT_ATOL,
+            },
             "evaluation": run.evaluation,
         },
     }

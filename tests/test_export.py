@@ -41,7 +41,7 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
     model = export_policy(black_box, policy, {"action_names": ["a", "b"]})
     check = check_export(model, black_box, policy, STATES)
     assert check.states == 200 and check.action_mismatches == 0
-    assert max(check.max_abs_diff.values()) < 1e-4
+    assert max(check.max_abs_diff.values()) < 1e-4 and check.tolerance_used < 1.0
 
     path = tmp_path / "model.onnx"
     onnx.save_model(model, str(path), save_as_external_data=False)
