@@ -95,11 +95,10 @@ def _wrap_table(result: Any) -> Table:
     from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL
 
     worst = max(result.export.max_abs_diff.values())
-    tolerance = f"{EXPORT_ATOL:g} + {EXPORT_RTOL:g}·|x|"
-    table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of {tolerance})")
+    table.add_row(f"ONNX vs torch, max |diff| (tol {EXPORT_ATOL:g}+{EXPORT_RTOL:g}|x|)", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tol)")
     for stage, seconds in result.timings.items():
         table.add_row(f"time: {stage}", f"{seconds:.2f} s")
-    table.add_row("time: total", f"{sum(result.timings.values()):.2f} s")
+    table.add_row("time: all stages", f"{sum(result.timings.values()):.2f} s")
     return table
 
 

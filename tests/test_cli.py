@@ -28,7 +28,7 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     bundle_dir = tmp_path / "cartpole.pwnet"
     assert f"bundle: {bundle_dir}" in result.output.replace("\n", "")
-    assert "held-out episodes" in result.output and "time: total" in result.output
+    assert "held-out episodes" in result.output and "time: all stages" in result.output
     assert runner.invoke(app, ["validate", str(bundle_dir)]).exit_code == 0
 
     meta = json.loads((bundle_dir / "bundle.json").read_text())
