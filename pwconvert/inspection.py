@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from pwconvert.agents import load_black_box
+from pwconvert.agents.blackbox import layer_list
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.rollout import random_policy, run_episodes
@@ -25,7 +26,7 @@ def inspect_agent(path: Path, env_id: str, head: str | None = None, trust: bool 
     return {
         "format": black_box.format,
         "sha256": black_box.sha256,
-        "linear layers": ", ".join(f"{layer.name} ({layer.shape})" for layer in black_box.layers),
+        "linear layers": layer_list(black_box.layers),
         "head (final linear layer)": f"{black_box.head.name} ({black_box.head.shape})",
         "latent size": black_box.latent_size,
         "observation shape": observation.shape,

@@ -38,13 +38,13 @@ class Trajectories:
     def __len__(self) -> int:
         return len(self.obs)
 
-    def mean_return(self) -> tuple[float, float]:
-        """Mean and standard error of the return over complete episodes."""
+    def return_stats(self) -> dict[str, float] | None:
+        """Mean and standard error of the return over complete episodes (None if none completed)."""
         returns = self.episode_returns[self.episode_complete]
         if len(returns) == 0:
-            return float("nan"), float("nan")
+            return None
         se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
-        return float(np.mean(returns)), se
+        return {"mean": float(np.mean(returns)), "se": se}
 
 
 @dataclass

@@ -67,6 +67,12 @@ class ActionSpace:
             return np.argmax(values, axis=-1).astype(np.int64) + self.start
         return np.clip(values, self.low, self.high).astype(np.float32)
 
+    def fidelity(self, actions: np.ndarray, reference: np.ndarray) -> float:
+        """How closely `actions` follow `reference` (the black box's): accuracy if discrete, else MSE."""
+        if self.discrete:
+            return float(np.mean(actions == reference))
+        return float(np.mean((actions - reference) ** 2))
+
     def contains(self, actions: np.ndarray) -> np.ndarray:
         """Per-row: is this action one that `env.step` accepts?"""
         if self.discrete:

@@ -232,36 +232,32 @@ def _action_space(ctx: _Context) -> Outcome:
     return (bool(inside.all()), f"{int(inside.sum())}/{len(inside)} actions (test and perturbed states) inside the action space")
 
 
-def _agent_checks(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int) -> list[Check]:
-    from pwconvert.agents import detect_format, load_black_box
+def _agent_source(ctx: _Context, agent: Path) -> Outcome:
+    from pwconvert.runtime import sha256_file
+
+    same = sha256_file(agent) == ctx.meta["source_agent"]["sha256"]
+    return (same, f"{agent.name} sha256 {'matches' if same else 'differs from'} the bundle's source agent")
+
+
+def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int) -> Outcome:
+    """Run the bundle on fresh seeds and compare its actions with the black box's on the states it visits."""
+    from pwconvert.agents import load_black_box
     from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import AgentSpec, EnvSpec
     from pwconvert.rollout import run_episodes
-    from pwconvert.runtime import sha256_file
 
     meta = ctx.meta
-    source = meta["source_agent"]
-    digest = sha256_file(agent)
-    checks = [Check("agent-source", digest == source["sha256"], f"{agent.name} sha256 {'matches' if digest == source['sha256'] else 'differs from'} the bundle's source agent")]
     spec = EnvSpec(meta["env"]["id"], meta["env"].get("kwargs") or {})
     observation, space = spaces_of(make_env(spec), spec)
-    black_box = load_black_box(agent, AgentSpec(format=detect_format(agent), head=None), observation, trust)
-
-    def bundle_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        return ctx.run(obs)["action"], {}
-
-    visited = run_episodes(spec, bundle_policy, seed=seed, episodes=episodes)
+    black_box = load_black_box(agent, AgentSpec(head=meta["source_agent"]["head"]), observation, trust)
+    visited = run_episodes(spec, lambda obs: (ctx.run(obs)["action"], {}), seed=seed, episodes=episodes)
     expected, _ = black_box.act(visited.obs, space)
     recorded = meta["metrics"]["fidelity"]["test"]
+    score = space.fidelity(visited.actions, expected)
     if space.discrete:
-        accuracy = float(np.mean(visited.actions == expected))
-        ok, measured, tol = accuracy >= recorded - ACCURACY_DROP, f"accuracy {accuracy:.4f} on {len(visited)} fresh states", f">= {recorded - ACCURACY_DROP:.4f}"
-    else:
-        mse = float(np.mean((visited.actions - expected) ** 2))
-        bound = recorded * MSE_FACTOR + 1e-3
-        ok, measured, tol = mse <= bound, f"MSE {mse:.4g} on {len(visited)} fresh states", f"<= {bound:.4g}"
-    checks.append(Check("agent-fidelity", ok, measured, tol))
-    return checks
+        return (score >= recorded - ACCURACY_DROP, f"accuracy {score:.4f} on {len(visited)} fresh states", f">= {recorded - ACCURACY_DROP:.4f}")
+    bound = recorded * MSE_FACTOR + 1e-3
+    return (score <= bound, f"MSE {score:.4g} on {len(visited)} fresh states", f"<= {bound:.4g}")
 
 
 BUNDLE_CHECKS: tuple[tuple[str, Callable[[_Context], Outcome]], ...] = (
@@ -284,10 +280,8 @@ def validate_bundle(path: Path, agent: Path | None = None, trust: bool = False, 
     for name, check in BUNDLE_CHECKS:
         report.checks.append(_guarded(name, lambda: check(ctx)))
     if agent is not None:
-        try:
-            report.checks.extend(_agent_checks(ctx, Path(agent), trust, episodes, seed))
-        except Exception as exc:  # noqa: BLE001 - reported as a failed check
-            report.checks.append(Check("agent-fidelity", False, f"could not run: {exc}"))
+        report.checks.append(_guarded("agent-source", lambda: _agent_source(ctx, Path(agent))))
+        report.checks.append(_guarded("agent-fidelity", lambda: _agent_fidelity(ctx, Path(agent), trust, episodes, seed)))
     return report
 
 

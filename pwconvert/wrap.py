@@ -53,7 +53,7 @@ class WrapResult:
 
 
 class _Stages:
-    """Wall time per stage, for the final table and `--profile`."""
+    """Wall time per stage, for the final table."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
@@ -65,12 +65,6 @@ class _Stages:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
-
-
-def _stats(values: np.ndarray) -> dict[str, float]:
-    values = np.asarray(values, dtype=np.float64)
-    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
-    return {"mean": float(np.mean(values)), "se": se}
 
 
 @dataclass
@@ -203,16 +197,12 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, action_space:
         ours = run_episodes(manifest.env, lambda obs: (session.run(["action"], {"obs": obs})[0], {}), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
         theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, action_space), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
     expected, _ = black_box.act(ours.obs, action_space)
-    if action_space.discrete:
-        agreement = float(np.mean(ours.actions == expected))
-    else:
-        agreement = float(np.mean((ours.actions - expected) ** 2))
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
-        "pwnet": _stats(ours.episode_returns),
-        "black_box": _stats(theirs.episode_returns),
-        "fidelity_on_visited": agreement,
+        "pwnet": ours.return_stats(),
+        "black_box": theirs.return_stats(),
+        "fidelity_on_visited": action_space.fidelity(ours.actions, expected),
         "visited_states": len(ours),
     }
 
@@ -323,7 +313,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "seed": manifest.data.seed,
             "num_envs": manifest.data.num_envs,
             "split": {"unit": run.splits.unit, "train": len(run.splits.train), "val": len(run.splits.val), "test": len(run.splits.test)},
-            "black_box_return": _stats(data.episode_returns[data.episode_complete]) if data.episode_complete.any() else None,
+            "black_box_return": data.return_stats(),
         },
         "metrics": {
             "fidelity": {"metric": run.trained.metric, **run.trained.fidelity},

@@ -41,9 +41,9 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
     _, space = spaces_of(make_env(manifest.env), manifest.env)
     black_box = load_black_box(EXAMPLE_AGENT, manifest.agent, bundle.observation_space)
     theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, space), seed=500, episodes=30)
-    assert ours.mean_return()[0] >= 0.97 * theirs.mean_return()[0]
+    assert ours.return_stats()["mean"] >= 0.97 * theirs.return_stats()["mean"]
     expected, _ = black_box.act(ours.obs, space)
-    assert np.mean(ours.actions == expected) >= 0.985
+    assert space.fidelity(ours.actions, expected) >= 0.985
 
 
 def test_inspect_shows_the_split(torchscript_agent: Path) -> None:

@@ -50,8 +50,9 @@ def test_step_budget_cuts_the_last_episodes() -> None:
     data = run_episodes(CARTPOLE, random_policy(spaces_of(make_env(CARTPOLE), CARTPOLE)[1], 0), seed=0, steps=100, num_envs=4)
     assert 100 <= len(data) < 104
     assert not data.episode_complete.all()
-    mean, _ = data.mean_return()
-    assert np.isfinite(mean)
+    complete = data.episode_returns[data.episode_complete]
+    stats = data.return_stats()
+    assert stats is not None and stats["mean"] == pytest.approx(complete.mean())
 
 
 def test_replay_renders_the_recorded_state() -> None:

@@ -23,10 +23,11 @@ _PICKLE_PROTOCOL_MARK = b"\x80"
 def detect_format(path: Path) -> str:
     """The checkpoint format, from the file's content (not its extension)."""
     if not path.is_file():
-        raise AgentError(f"{path}: agent checkpoint not found. Pass the path of a .pt, .zip or .onnx file.")
+        raise AgentError(f"{path}: agent checkpoint not found. Pass the path of a TorchScript or torch.save'd agent.")
     if zipfile.is_zipfile(path):
         try:
-            names = zipfile.ZipFile(path).namelist()
+            with zipfile.ZipFile(path) as archive:
+                names = archive.namelist()
         except zipfile.BadZipFile as exc:
             raise AgentError(f"{path}: a damaged zip archive ({exc}). Re-save the checkpoint.") from None
         if "policy.pth" in names and "data" in names:

@@ -82,18 +82,22 @@ class BlackBox:
         return diff
 
     def candidates_text(self) -> str:
-        found = ", ".join(f"'{layer.name}' ({layer.shape})" for layer in self.layers) or "none"
         return (
-            f"Linear layers found: {found}. Name the final one in the manifest as agent.head, and make sure the "
+            f"Linear layers found: {layer_list(self.layers)}. Name the final one in the manifest as agent.head, and make sure the "
             "agent's forward returns that layer's output unchanged (no softmax, tanh or scaling after it)."
         )
+
+
+def layer_list(layers: list[LinearLayer]) -> str:
+    """`'body.0' (4 -> 64), 'head' (64 -> 2)`, for messages."""
+    return ", ".join(f"'{layer.name}' ({layer.shape})" for layer in layers) or "none"
 
 
 def split_graph(model: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
     """Find the final linear layer (checking it against the manifest's agent.head) and cut out the encoder."""
     layers = linear_layers(model)
     head = final_linear(model)
-    found = ", ".join(f"'{layer.name}' ({layer.shape})" for layer in layers) or "none"
+    found = layer_list(layers)
     if head is None:
         op, node = producer_of(model, model.graph.output[0].name)
         raise AgentError(
