@@ -127,7 +127,7 @@ def validate(
 @app.command()
 def inspect(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
-    env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in (gives the observation shape and checks the split).")] = ...,
+    env: Annotated[str | None, typer.Option(help="Gymnasium id the agent acts in: gives the spaces and checks the split on real states.")] = None,
     head: Annotated[str | None, typer.Option(help="Name of the final linear layer, if not detected.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
 ) -> None:

@@ -53,6 +53,12 @@ def test_inspect_shows_the_split(torchscript_agent: Path) -> None:
         assert text in result.output
 
 
+def test_inspect_without_an_env_reads_the_input_size_off_the_first_layer(torchscript_agent: Path) -> None:
+    result = runner.invoke(app, ["inspect", str(torchscript_agent)])
+    assert result.exit_code == 0, result.output
+    assert "(4,) (from the first layer)" in result.output and "random inputs" in result.output
+
+
 def test_pickled_agent_needs_the_trust_flag(pickled_agent: Path, tmp_path: Path) -> None:
     actions = [  # a random network may never choose one of the actions, so no class_mean here
         {"name": "left", "prototypes": [{"name": "first state", "weight": 1.0, "state": {"index": 0}}]},

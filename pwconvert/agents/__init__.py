@@ -60,8 +60,11 @@ def _looks_like_onnx(path: Path) -> bool:
         return False
 
 
-def load_black_box(path: str | Path, spec: AgentSpec, observation: ObservationSpace, trust: bool = False) -> BlackBox:
-    """Load `path` as the manifest says and split it into encoder and head (not yet checked on real states)."""
+def load_black_box(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False) -> BlackBox:
+    """Load `path` as the manifest says and split it into encoder and head (not yet checked on real states).
+
+    Without an `observation` space the input is taken to be a vector as wide as the first linear layer.
+    """
     from pwconvert.agents import torch_agents
 
     path = Path(path)
@@ -71,8 +74,15 @@ def load_black_box(path: str | Path, spec: AgentSpec, observation: ObservationSp
     if found not in SUPPORTED:
         raise AgentError(f"{path}: {found} checkpoints are not supported by this version of pwconvert; supported: {', '.join(SUPPORTED)}.")
     module = torch_agents.load_torchscript(path) if found == "torchscript" else torch_agents.load_pickled_module(path, trust)
+    if observation is None:
+        first = torch_agents.first_linear(module)
+        if first is None:
+            raise AgentError(f"{path}: the agent does not start with a linear layer, so its input shape is unknown. Give the environment (--env ENV_ID).")
+        shape: tuple[int, ...] = (first[1],)
+    else:
+        shape = observation.shape
     reference = torch_agents.module_reference(module, path)
-    reference(np.zeros((2, *observation.shape), np.float32))  # a shape mismatch is reported here, plainly
-    model = torch_agents.module_to_onnx(module, observation.shape, path)
+    reference(np.zeros((2, *shape), np.float32))  # a shape mismatch is reported here, plainly
+    model = torch_agents.module_to_onnx(module, shape, path)
     encoder, head, layers = split_graph(model, spec.head, path)
     return BlackBox(found, path, sha256_file(path), encoder, head, layers, reference)

@@ -96,7 +96,7 @@ def layer_list(layers: list[LinearLayer]) -> str:
 def split_graph(model: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
     """Find the final linear layer (checking it against the manifest's agent.head) and cut out the encoder."""
     layers = linear_layers(model)
-    head = final_linear(model)
+    head = final_linear(model, layers)
     found = layer_list(layers)
     if head is None:
         op, node = producer_of(model, model.graph.output[0].name)

@@ -96,15 +96,16 @@ def resolve_identity(model: onnx.ModelProto, tensor: str) -> str:
     return tensor
 
 
-def final_linear(model: onnx.ModelProto) -> LinearLayer | None:
+def final_linear(model: onnx.ModelProto, layers: list[LinearLayer] | None = None) -> LinearLayer | None:
     """The linear layer that produces the graph's first output, or None if something else does."""
     output = resolve_identity(model, model.graph.output[0].name)
-    return next((layer for layer in linear_layers(model) if layer.output == output), None)
+    return next((layer for layer in (layers if layers is not None else linear_layers(model)) if layer.output == output), None)
 
 
 def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
     """The subgraph from the observation input to `latent`, with its single output renamed `z`."""
     inputs = [i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    inferred = onnx.shape_inference.infer_shapes(model)
     if latent in inputs:  # the agent is a single linear layer: the latent is the observation itself
         sub = onnx.ModelProto()
         sub.CopyFrom(model)
@@ -113,12 +114,11 @@ def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
         del sub.graph.output[:]
         del sub.graph.value_info[:]
     else:
-        inferred = onnx.shape_inference.infer_shapes(model)
         sub = onnx.utils.Extractor(inferred).extract_model(inputs, [latent])
     if latent != LATENT:
         _rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
         sub.graph.node.append(helper.make_node("Identity", [latent], [LATENT], name="pwconvert_latent"))
-    dims = [d.dim_param or d.dim_value for d in _value_type(model, latent)]
+    dims = [d.dim_param or d.dim_value for d in _dims(inferred, latent)]
     del sub.graph.output[:]
     sub.graph.output.append(helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, ["batch", *dims[1:]] if dims else None))
     return sub
@@ -133,8 +133,8 @@ def _rename_tensor(graph: onnx.GraphProto, old: str, new: str) -> None:
             tensor.name = new
 
 
-def _value_type(model: onnx.ModelProto, name: str) -> list[onnx.TensorShapeProto.Dimension]:
-    inferred = onnx.shape_inference.infer_shapes(model)
+def _dims(inferred: onnx.ModelProto, name: str) -> list[onnx.TensorShapeProto.Dimension]:
+    """The inferred shape of tensor `name` ([] when unknown)."""
     for vi in [*inferred.graph.value_info, *inferred.graph.input, *inferred.graph.output]:
         if vi.name == name and vi.type.tensor_type.HasField("shape"):
             return list(vi.type.tensor_type.shape.dim)

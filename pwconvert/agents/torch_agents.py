@@ -62,12 +62,20 @@ def last_line(exc: BaseException) -> str:
     return lines[-1] if lines else type(exc).__name__
 
 
-def _input_hint(module: torch.nn.Module) -> str:
+def first_linear(module: torch.nn.Module) -> tuple[str, int] | None:
+    """(name, in_features) of the first nn.Linear, if the module starts with one; TorchScript included."""
     for name, sub in module.named_modules():
         weight = getattr(sub, "weight", None)
         if isinstance(weight, torch.Tensor) and weight.ndim == 2 and getattr(sub, "original_name", type(sub).__name__) == "Linear":
-            return f" Its first linear layer '{name}' takes {weight.shape[1]} features."
-    return ""
+            return name, int(weight.shape[1])
+        if isinstance(weight, torch.Tensor) and weight.ndim > 2:  # a convolution comes first
+            return None
+    return None
+
+
+def _input_hint(module: torch.nn.Module) -> str:
+    first = first_linear(module)
+    return f" Its first linear layer '{first[0]}' takes {first[1]} features." if first else ""
 
 
 def module_reference(module: torch.nn.Module, path: Path):
