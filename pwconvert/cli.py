@@ -63,17 +63,18 @@ def main(
 
 @app.command()
 def wrap(
-    agent: Annotated[Path, typer.Argument(help="The trained agent: a TorchScript module or a torch.save'd nn.Module.")],
+    agent: Annotated[Path, typer.Argument(help="The trained agent: TorchScript, torch.save'd module or state dict, stable-baselines3 zip, or ONNX.")],
     manifest: Annotated[Path, typer.Argument(help="The prototype manifest (YAML); see schemas/manifest.schema.json.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Directory that receives NAME.pwnet/.")] = Path("out"),
     seed: Annotated[int | None, typer.Option(help="Override the manifest's data and training seeds.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module (runs code from the file).")] = False,
+    vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file whose observation statistics join the graph.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
     from pwconvert.wrap import wrap as run_wrap
 
-    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty()))
+    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(), vecnormalize=vecnormalize))
     out.print(_wrap_table(result))
     out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
 
@@ -107,6 +108,7 @@ def validate(
     bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
     agent: Annotated[Path | None, typer.Option(help="Also check fidelity against this black box on fresh rollouts.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling the --agent file.")] = False,
+    vecnormalize: Annotated[Path | None, typer.Option(help="The --agent's VecNormalize.save() file, if it was wrapped with one.")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Fresh episodes for the --agent check.")] = 10,
 ) -> None:
     """Check a bundle: schema, hashes, ONNX, test vectors, prototypes, action space. Exit 0 pass, 1 fail, 2 bad input."""
@@ -117,7 +119,7 @@ def validate(
         _fail(BundleError(f"{bundle}: no such bundle directory. Pass the NAME.pwnet directory that `pwconvert wrap` wrote."))
     if agent is not None and not agent.is_file():
         _fail(BundleError(f"--agent {agent}: file not found. Pass the checkpoint the bundle was made from."))
-    report = _run(lambda: validate_bundle(bundle, agent=agent, trust=trust_checkpoint, episodes=episodes))
+    report = _run(lambda: validate_bundle(bundle, agent=agent, trust=trust_checkpoint, episodes=episodes, vecnormalize=vecnormalize))
     for line, check in zip(report.text().splitlines(), report.checks):
         out.print(line, style=None if check.passed else "bold red", highlight=False, soft_wrap=True, markup=False)
     out.print(report.text().splitlines()[-1], style="green" if report.passed else "bold red", highlight=False, markup=False, soft_wrap=True)
@@ -129,12 +131,13 @@ def inspect(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str | None, typer.Option(help="Gymnasium id the agent acts in: gives the spaces and checks the split on real states.")] = None,
     head: Annotated[str | None, typer.Option(help="Name of the final linear layer, if not detected.")] = None,
+    factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
 ) -> None:
     """Show what pwconvert sees in a checkpoint: format, linear layers, head, latent size, spaces."""
     from pwconvert.inspection import inspect_agent
 
-    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint))
+    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory))
     table = Table(title=f"pwconvert inspect {agent}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")

@@ -52,7 +52,7 @@ def spaces_of(env: Any, spec: EnvSpec) -> tuple[ObservationSpace, ActionSpace]:
             f"env '{spec.id}' has a {type(obs).__name__} observation space; pwconvert supports Box observations. "
             "Wrap the environment (for example gymnasium.wrappers.FlattenObservation) and register it under a new id."
         )
-    observation = ObservationSpace(tuple(obs.shape), obs.low.astype(np.float32), obs.high.astype(np.float32))
+    observation = ObservationSpace(tuple(obs.shape), obs.low.astype(np.float32), obs.high.astype(np.float32), obs.dtype.name)
     if isinstance(act, spaces.Discrete):
         return observation, ActionSpace("discrete", int(act.n), start=int(act.start))
     if isinstance(act, spaces.Box) and len(act.shape) == 1:

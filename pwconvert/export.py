@@ -18,6 +18,7 @@ import torch
 from pwconvert import BUNDLE_FORMAT_VERSION, __version__
 from pwconvert.agents import BlackBox
 from pwconvert.agents.onnx_graph import LATENT
+from pwconvert.compare import compare_outputs
 from pwconvert.errors import ExportError
 from pwconvert.model import ExportedPolicy
 from pwconvert.runtime import OUTPUTS, make_session
@@ -25,8 +26,6 @@ from pwconvert.torch_onnx import export_module
 
 EXPORT_RTOL = 1e-5
 EXPORT_ATOL = 1e-5
-TIE_MARGIN = 1e-4
-"""Discrete actions are compared only where the best action leads the next by more than this."""
 
 
 def _prefix_internal(model: onnx.ModelProto, prefix: str, keep: set[str]) -> onnx.ModelProto:
@@ -79,37 +78,54 @@ def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[st
 class ExportCheck:
     max_abs_diff: dict[str, float]
     tolerance_used: float
-    """max |onnx - torch| / (atol + rtol * |torch|) over the compared outputs: below 1 passes."""
+    """Largest |onnx - torch| / tolerance over the compared outputs (see pwconvert.compare): below 1 passes."""
     action_mismatches: int
     states: int
 
 
-def check_export(model: onnx.ModelProto, black_box: BlackBox, policy: ExportedPolicy, obs: np.ndarray) -> ExportCheck:
-    """ONNX Runtime against the torch wrapper on held-out states; raise ExportError beyond the tolerance."""
-    session = make_session(model.SerializeToString())
-    got = dict(zip(OUTPUTS, session.run(list(OUTPUTS), {"obs": obs})))
-    z = black_box.latents(obs)  # same batch as above, so both sides see identical latents
+class LatentProbe:
+    """The bundle's graph with the latent z exposed as an extra output (for checks; never shipped).
+
+    Comparing the graph with torch on the very latents the graph computed isolates what the export must get
+    right from float32 noise in the encoder, which the similarity amplifies near a prototype (d(sim)/d(d^2) is
+    -1/(d^2 + eps) there).
+    """
+
+    def __init__(self, model: onnx.ModelProto) -> None:
+        probe = onnx.ModelProto()
+        probe.CopyFrom(model)
+        probe.graph.output.append(onnx.helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, None))
+        self._session = make_session(probe.SerializeToString())
+
+    def run(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(z, the three outputs) for a batch of observations."""
+        *outputs, z = self._session.run([*OUTPUTS, LATENT], {"obs": np.ascontiguousarray(obs, dtype=np.float32)})
+        return z, dict(zip(OUTPUTS, outputs))
+
+
+def torch_outputs(policy: ExportedPolicy, z: np.ndarray) -> dict[str, np.ndarray]:
     with torch.no_grad():
-        expected = dict(zip(OUTPUTS, (t.numpy() for t in policy(torch.as_tensor(z)))))
-    diffs, problems, used = {}, [], 0.0
-    for name in ("action_values", "similarities"):
-        gap = np.abs(got[name] - expected[name])
-        diffs[name] = float(gap.max())
-        used = max(used, float(np.max(gap / (EXPORT_ATOL + EXPORT_RTOL * np.abs(expected[name])))))
-        if not np.allclose(got[name], expected[name], rtol=EXPORT_RTOL, atol=EXPORT_ATOL):
-            problems.append(f"{name} differ by up to {diffs[name]:.3g}")
-    if policy.discrete:
-        top2 = np.sort(expected["action_values"], axis=1)[:, -2:] if expected["action_values"].shape[1] > 1 else None
-        decided = np.ones(len(obs), bool) if top2 is None else (top2[:, 1] - top2[:, 0]) > TIE_MARGIN
-        mismatches = int(np.sum((got["action"] != expected["action"]) & decided))
-    else:
-        diffs["action"] = float(np.max(np.abs(got["action"] - expected["action"])))
-        mismatches = int(np.sum(~np.all(np.isclose(got["action"], expected["action"], rtol=EXPORT_RTOL, atol=EXPORT_ATOL), axis=1)))
-    if mismatches:
-        problems.append(f"{mismatches} actions differ")
-    if problems:
+        return dict(zip(OUTPUTS, (t.numpy() for t in policy(torch.as_tensor(z)))))
+
+
+def check_export(probe: LatentProbe, black_box: BlackBox, policy: ExportedPolicy, obs: np.ndarray) -> ExportCheck:
+    """ONNX Runtime against the torch wrapper on held-out states; raise ExportError beyond the tolerance.
+
+    The graph's encoder must give the black box's latents (up to float32 noise), and the graph's outputs must
+    match the torch wrapper applied to the graph's own latents within rtol and atol 1e-5.
+    """
+    z, got = probe.run(obs)
+    reference = black_box.latents(obs)
+    scale = float(np.max(np.abs(reference))) or 1.0
+    if not np.allclose(z, reference, rtol=1e-4, atol=1e-4 * scale):
+        raise ExportError(f"the bundle's encoder does not reproduce the black box's latents (max |difference| {float(np.max(np.abs(z - reference))):.3g}). No bundle was written. Please report this with the agent.")
+    expected = torch_outputs(policy, z)
+    weights = policy.model.weights.numpy()
+    scale = None if policy.discrete else policy.scale.numpy()
+    comparison = compare_outputs(got, expected, weights, scale, EXPORT_RTOL, EXPORT_ATOL)
+    if not comparison.passed:
         raise ExportError(
-            f"the ONNX graph does not reproduce the torch wrapper on {len(obs)} held-out states: {'; '.join(problems)} "
+            f"the ONNX graph does not reproduce the torch wrapper on {len(obs)} held-out states: {'; '.join(comparison.problems)} "
             f"(tolerance rtol {EXPORT_RTOL:g}, atol {EXPORT_ATOL:g}). No bundle was written. Please report this with the agent."
         )
-    return ExportCheck(diffs, used, mismatches, len(obs))
+    return ExportCheck(comparison.max_abs_diff, comparison.tolerance_used, comparison.action_mismatches, len(obs))

@@ -11,39 +11,61 @@ from pwconvert.agents import load_black_box
 from pwconvert.agents.blackbox import layer_list
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.spaces import ObservationSpace
 from pwconvert.rollout import random_policy, run_episodes
 
 PROBE_STATES = 256
 
 
-def inspect_agent(path: Path, env_id: str | None = None, head: str | None = None, trust: bool = False) -> dict[str, Any]:
+def inspect_agent(path: Path, env_id: str | None = None, head: str | None = None, trust: bool = False, factory: str | None = None) -> dict[str, Any]:
     """Format, linear layers, detected head, latent size and spaces; the split is checked on states.
 
     With `env_id` the states are real (a random policy in the environment) and the spaces are the env's;
-    without it the input is assumed to be a vector as wide as the first layer and checked on random inputs.
+    without it they are drawn inside the observation space the checkpoint declares (or its input shape).
     """
+    spec = AgentSpec(head=head, factory=factory, base_dir=Path.cwd())
     if env_id is not None:
-        spec = EnvSpec(env_id)
-        env = make_env(spec)
-        observation, action_space = spaces_of(env, spec)
+        env_spec = EnvSpec(env_id)
+        env = make_env(env_spec)
+        observation, action_space = spaces_of(env, env_spec)
         env.close()
-        black_box = load_black_box(path, AgentSpec(head=head), observation, trust)
-        states = run_episodes(spec, random_policy(action_space, 0), seed=0, steps=PROBE_STATES).obs
+        black_box = load_black_box(path, spec, observation, trust)
+        states = run_episodes(env_spec, random_policy(action_space, 0), seed=0, steps=PROBE_STATES).obs
         where = f"random-policy states of {env_id}"
-        info_spaces = {"observation shape": observation.shape, "action space": action_space.to_json()}
+        spaces = {"observation space": _describe(observation), "action space": action_space.to_json()}
     else:
-        black_box = load_black_box(path, AgentSpec(head=head), None, trust)
-        shape = (int(black_box.layers[0].weight.shape[1]),)
-        states = np.random.default_rng(0).normal(size=(PROBE_STATES, *shape)).astype(np.float32)
-        where = "random inputs (give --env to check on real states)"
-        info_spaces = {"observation shape": f"{shape} (from the first layer)", "outputs": black_box.output_size}
+        black_box = load_black_box(path, spec, None, trust)
+        declared = black_box.observation_space
+        shape = declared.shape if declared is not None else tuple(d.dim_value for d in black_box.encoder.graph.input[0].type.tensor_type.shape.dim[1:])
+        states = _draw(declared, shape)
+        where = "states drawn inside the declared observation space" if declared is not None else "random inputs (give --env to check on real states)"
+        spaces = {
+            "observation space": _describe(declared) if declared is not None else f"{shape} (the graph's input)",
+            "action space": black_box.action_space.to_json() if black_box.action_space is not None else f"{black_box.output_size} outputs (give --env for the space)",
+        }
     diff = black_box.verify_split(states, where)
     return {
         "format": black_box.format,
         "sha256": black_box.sha256,
+        **black_box.details,
         "linear layers": layer_list(black_box.layers),
         "head (final linear layer)": f"{black_box.head.name} ({black_box.head.shape})",
         "latent size": black_box.latent_size,
-        **info_spaces,
+        **spaces,
         "split check": f"head(f_enc(s)) reproduces the agent on {len(states)} {where} (max |diff| {diff:.2g})",
     }
+
+
+def _describe(space: ObservationSpace) -> str:
+    return f"{space.shape} {space.dtype}"
+
+
+def _draw(space: ObservationSpace | None, shape: tuple[int, ...]) -> np.ndarray:
+    """Uniform inside finite bounds, standard normal along unbounded sides."""
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(PROBE_STATES, *shape)).astype(np.float32)
+    if space is None:
+        return normal
+    bounded = np.isfinite(space.low) & np.isfinite(space.high)
+    uniform = rng.uniform(np.where(bounded, space.low, 0), np.where(bounded, space.high, 1), (PROBE_STATES, *shape)).astype(np.float32)
+    return np.where(bounded, uniform, normal)

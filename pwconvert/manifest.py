@@ -26,6 +26,10 @@ class AgentSpec:
     """auto | torch | torchscript | sb3 | onnx; auto detects the format from the file's content."""
     head: str | None = None
     """Module path of the final linear layer; found from the graph when None."""
+    factory: str | None = None
+    """For a state dict: 'package.module:function' that builds the module the weights belong to."""
+    base_dir: Path | None = None
+    """The manifest's directory, searched first for the factory's module."""
 
 
 @dataclass(frozen=True)
@@ -184,7 +188,7 @@ def parse_manifest(raw: Any, path: Path) -> Manifest:
     return Manifest(
         path=path,
         name=raw.get("name") or default_name(env.id),
-        agent=AgentSpec(**(raw.get("agent") or {})),
+        agent=AgentSpec(**(raw.get("agent") or {}), base_dir=base),
         env=env,
         data=data,
         actions=actions,

@@ -3,7 +3,7 @@
     z_ij = h_ij(z)                      one projection head per prototype (all heads batched)
     sim_ij = log((d^2 + 1) / (d^2 + eps)),  d = |z_ij - p_ij|,  p_ij = h_ij(f_enc(s_p_ij))
     a'_i = sum_j W'_ij sim_ij           W' fixed, set by a person
-    action = argmax a' (discrete) | act_i(a'_i) clipped to the Box (continuous)
+    action = argmax a' (discrete) | clip(offset + scale * act_i(a'_i)) (continuous; see pwconvert.actions)
 
 Each head is Linear -> row-wise normalisation -> ReLU -> Linear (the paper's InstanceNorm1d on a 2-D input
 normalises each row over its features, which is layer_norm without affine parameters).
@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pwconvert.spaces import ActionSpace
+from pwconvert.actions import ActionMap
 
 NORM_EPS = 1e-5  # InstanceNorm1d's default
 ACTIVATIONS = {"identity": lambda x: x, "tanh": torch.tanh, "sigmoid": torch.sigmoid, "relu": torch.relu}
@@ -103,21 +103,21 @@ class PWNet(nn.Module):
 class ExportedPolicy(nn.Module):
     """z -> (action, action_values, similarities), exactly the bundle's three outputs, prototypes cached."""
 
-    def __init__(self, model: PWNet, action_space: ActionSpace) -> None:
+    def __init__(self, model: PWNet, actions: ActionMap) -> None:
         super().__init__()
         if model.cached_prototypes is None:
             model.cache_prototypes()
         self.model = model
-        self.discrete = action_space.discrete
-        self.start = action_space.start
+        self.discrete = actions.space.discrete
+        self.start = actions.space.start
         if not self.discrete:
-            self.register_buffer("low", torch.as_tensor(action_space.low, dtype=torch.float32))
-            self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
+            for name, value in (("low", actions.space.low), ("high", actions.space.high), ("offset", actions.offset), ("scale", actions.scale)):
+                self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         values, sims = self.model(z)
         if self.discrete:
             action = torch.argmax(values, dim=-1) + self.start
         else:
-            action = torch.minimum(torch.maximum(self.model.activate(values), self.low), self.high)
+            action = torch.minimum(torch.maximum(self.offset + self.scale * self.model.activate(values), self.low), self.high)
         return action, values, sims

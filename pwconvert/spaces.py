@@ -25,14 +25,26 @@ class ObservationSpace:
     shape: tuple[int, ...]
     low: np.ndarray
     high: np.ndarray
+    dtype: str = "float32"
+    """The environment's dtype (uint8 for pixels); the model's input is float32 whatever it is."""
+
+    @property
+    def is_image(self) -> bool:
+        """Pixels as stable-baselines3 sees them: uint8, three dimensions, bounds 0 and 255."""
+        return self.dtype == "uint8" and len(self.shape) == 3 and bool(np.all(self.low == 0) and np.all(self.high == 255))
+
+    def channels_last_of_me(self, shape: tuple[int, ...]) -> bool:
+        """Whether `shape` is this (C, H, W) space as (H, W, C): what SB3's VecTransposeImage undoes."""
+        return len(self.shape) == 3 and tuple(shape) == (self.shape[1], self.shape[2], self.shape[0]) and tuple(shape) != self.shape
 
     def to_json(self) -> dict[str, Any]:
-        return {"type": "box", "shape": list(self.shape), "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
+        return {"type": "box", "shape": list(self.shape), "dtype": self.dtype, "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "ObservationSpace":
         shape = tuple(data["shape"])
-        return cls(shape, _bounds_from_json(data["low"], -np.inf, shape), _bounds_from_json(data["high"], np.inf, shape))
+        low, high = _bounds_from_json(data["low"], -np.inf, shape), _bounds_from_json(data["high"], np.inf, shape)
+        return cls(shape, low, high, data.get("dtype", "float32"))
 
 
 @dataclass(frozen=True)

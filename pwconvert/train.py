@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from pwconvert.manifest import TrainingConfig
 from pwconvert.model import PWNet
 from pwconvert.progress import Progress
-from pwconvert.spaces import ActionSpace
+from pwconvert.actions import ActionMap
 
 _EVAL_CHUNK = 65536
 _MIN_EPISODES_FOR_EPISODE_SPLIT = 5
@@ -52,13 +52,6 @@ def split_rows(episode: np.ndarray, holdout: float, validation: float, seed: int
     )
 
 
-def imitation_targets(actions: np.ndarray, action_space: ActionSpace) -> np.ndarray:
-    """What the heads learn to reproduce: the black box's action index, or its (clipped) action vector."""
-    if action_space.discrete:
-        return (actions - action_space.start).astype(np.int64)
-    return actions.astype(np.float32)
-
-
 @dataclass
 class TrainResult:
     model: PWNet
@@ -71,23 +64,26 @@ class TrainResult:
     seconds: float = 0.0
 
 
-def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, action_space: ActionSpace) -> tuple[float, float]:
-    """(accuracy or MSE against the black box, training loss) on a whole split, in chunks."""
+def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap) -> tuple[float, float]:
+    """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks."""
     hits, sq_err, loss, n = 0.0, 0.0, 0.0, len(z)
     if n == 0:
         return float("nan"), float("nan")
+    discrete = actions.space.discrete
+    if not discrete:
+        low, high = torch.as_tensor(actions.space.low), torch.as_tensor(actions.space.high)
+        offset, scale = torch.as_tensor(actions.offset), torch.as_tensor(actions.scale)
     with torch.no_grad():
         for start in range(0, n, _EVAL_CHUNK):
             values, _ = model(z[start : start + _EVAL_CHUNK])
             target = targets[start : start + _EVAL_CHUNK]
-            loss += float(_loss(model, values, target, action_space.discrete)) * len(target)
-            if action_space.discrete:
+            loss += float(_loss(model, values, target, discrete)) * len(target)
+            if discrete:
                 hits += float((values.argmax(dim=-1) == target).sum())
             else:
-                low, high = torch.as_tensor(action_space.low), torch.as_tensor(action_space.high)
-                action = torch.minimum(torch.maximum(model.activate(values), low), high)
-                sq_err += float((action - target).pow(2).mean(dim=1).sum())
-    return (hits / n if action_space.discrete else sq_err / n), loss / n
+                ours = torch.minimum(torch.maximum(offset + scale * model.activate(values), low), high)
+                sq_err += float((ours - (offset + scale * target)).pow(2).mean(dim=1).sum())
+    return (hits / n if discrete else sq_err / n), loss / n
 
 
 def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
@@ -110,10 +106,13 @@ def train_pwnet(
     targets: np.ndarray,
     splits: Splits,
     config: TrainingConfig,
-    action_space: ActionSpace,
+    actions: ActionMap,
     show_progress: bool = False,
 ) -> TrainResult:
-    """Train the heads with Adam and exponential learning-rate decay; keep the best epoch on validation."""
+    """Train the heads with Adam and exponential learning-rate decay; keep the best epoch on validation.
+
+    `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`).
+    """
     started = time.perf_counter()
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
@@ -124,7 +123,8 @@ def train_pwnet(
     y = torch.as_tensor(targets)
     z_train, y_train = z[splits.train], y[splits.train]
     z_val, y_val = z[splits.val], y[splits.val]
-    metric = "accuracy" if action_space.discrete else "mse"
+    discrete = actions.space.discrete
+    metric = "accuracy" if discrete else "mse"
     history: list[dict[str, float]] = []
     best_score, best_epoch, best_state = None, config.epochs, None
     with Progress("training", total=config.epochs, enabled=show_progress) as bar:
@@ -134,7 +134,7 @@ def train_pwnet(
             total = 0.0
             for batch in order.split(config.batch_size):
                 values, _ = model(z_train[batch])
-                loss = _loss(model, values, y_train[batch], action_space.discrete)
+                loss = _loss(model, values, y_train[batch], discrete)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -144,7 +144,7 @@ def train_pwnet(
             entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train))}
             status = f"loss {entry['train_loss']:.4f}"
             if len(z_val):
-                entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, action_space)
+                entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
                 status += f"  val {metric} {entry['val_' + metric]:.4f}"
                 if _better(metric, entry["val_" + metric], best_score):
                     best_score, best_epoch = entry["val_" + metric], epoch
@@ -155,7 +155,7 @@ def train_pwnet(
         model.heads.load_state_dict(best_state)
     model.eval()
     model.cache_prototypes()
-    scores = {"train": fidelity(model, z_train, y_train, action_space)[0], "test": fidelity(model, z[splits.test], y[splits.test], action_space)[0]}
+    scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
     if len(z_val):
-        scores["val"] = fidelity(model, z_val, y_val, action_space)[0]
+        scores["val"] = fidelity(model, z_val, y_val, actions)[0]
     return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started)

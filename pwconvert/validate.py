@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from pwconvert.bundle import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes
+from pwconvert.compare import compare_outputs
 from pwconvert.runtime import OUTPUTS, make_session, read_meta
 from pwconvert.schema_validation import schema_errors
 from pwconvert.spaces import ActionSpace
@@ -24,7 +25,6 @@ VECTOR_RTOL = 1e-4
 VECTOR_ATOL = 1e-4
 SELF_SIMILARITY_TOL = 1e-3
 WEIGHTS_TOL = 1e-3
-TIE_MARGIN = 1e-4
 ACCURACY_DROP = 0.02
 """--agent: fresh-rollout accuracy may fall this far below the bundle's recorded held-out accuracy."""
 MSE_FACTOR = 2.0
@@ -175,24 +175,15 @@ def _interface(ctx: _Context) -> Outcome:
 
 def _test_vectors(ctx: _Context) -> Outcome:
     v = ctx.vectors
-    out = ctx.run(v["obs"])
-    worst = 0.0
-    problems = []
-    for name in ("action_values", "similarities"):
-        diff = np.abs(out[name] - v[name])
-        worst = max(worst, float(diff.max()))
-        if not np.allclose(out[name], v[name], rtol=VECTOR_RTOL, atol=VECTOR_ATOL):
-            problems.append(f"{name} differ by up to {float(diff.max()):.3g}")
-    if ctx.action_space.discrete:
-        values = np.sort(v["action_values"], axis=1)
-        decided = values[:, -1] - values[:, -2] > TIE_MARGIN if values.shape[1] > 1 else np.ones(len(values), bool)
-        bad = int(np.sum((out["action"] != v["action"]) & decided))
-    else:
-        bad = int(np.sum(~np.all(np.isclose(out["action"], v["action"], rtol=VECTOR_RTOL, atol=VECTOR_ATOL), axis=1)))
-    if bad:
-        problems.append(f"{bad} actions differ")
-    measured = f"{len(v['obs'])} states, max |diff| {worst:.2g}" + (f"; {'; '.join(problems)}" if problems else "")
-    return (not problems, measured, f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|x|")
+    meta = ctx.meta
+    weights = np.zeros((ctx.action_space.size, len(meta["prototypes"])))
+    for j, proto in enumerate(meta["prototypes"]):
+        weights[proto["action"], j] = proto["weight"]
+    scale = None if ctx.action_space.discrete else np.asarray(meta["action_map"]["scale"], np.float64)
+    result = compare_outputs(ctx.run(v["obs"]), v, weights, scale, VECTOR_RTOL, VECTOR_ATOL)
+    worst = max(result.max_abs_diff.values())
+    measured = f"{len(v['obs'])} states, max |diff| {worst:.2g} ({100 * result.tolerance_used:.0f}% of tolerance)"
+    return (result.passed, measured + (f"; {'; '.join(result.problems)}" if result.problems else ""), f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|terms|")
 
 
 def _prototypes(ctx: _Context) -> Outcome:
@@ -239,7 +230,7 @@ def _agent_source(ctx: _Context, agent: Path) -> Outcome:
     return (same, f"{agent.name} sha256 {'matches' if same else 'differs from'} the bundle's source agent")
 
 
-def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int) -> Outcome:
+def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int, vecnormalize: Path | None) -> Outcome:
     """Run the bundle on fresh seeds and compare its actions with the black box's on the states it visits."""
     from pwconvert.agents import load_black_box
     from pwconvert.envs import make_env, spaces_of
@@ -249,9 +240,11 @@ def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed
     meta = ctx.meta
     spec = EnvSpec(meta["env"]["id"], meta["env"].get("kwargs") or {})
     observation, space = spaces_of(make_env(spec), spec)
-    black_box = load_black_box(agent, AgentSpec(head=meta["source_agent"]["head"]), observation, trust)
+    source = meta["source_agent"]
+    agent_spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
+    black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize)
     visited = run_episodes(spec, lambda obs: (ctx.run(obs)["action"], {}), seed=seed, episodes=episodes)
-    expected, _ = black_box.act(visited.obs, space)
+    expected, _ = black_box.act(visited.obs, black_box.action_map(space))
     recorded = meta["metrics"]["fidelity"]["test"]
     score = space.fidelity(visited.actions, expected)
     if space.discrete:
@@ -273,7 +266,9 @@ BUNDLE_CHECKS: tuple[tuple[str, Callable[[_Context], Outcome]], ...] = (
 )
 
 
-def validate_bundle(path: Path, agent: Path | None = None, trust: bool = False, episodes: int = 10, seed: int = 2_000_000) -> Report:
+def validate_bundle(
+    path: Path, agent: Path | None = None, trust: bool = False, episodes: int = 10, seed: int = 2_000_000, vecnormalize: Path | None = None
+) -> Report:
     """Run every check on the bundle at `path` (and, with `agent`, fidelity against it on fresh rollouts)."""
     ctx = _Context(Path(path))
     report = Report(Path(path))
@@ -281,7 +276,7 @@ def validate_bundle(path: Path, agent: Path | None = None, trust: bool = False, 
         report.checks.append(_guarded(name, lambda: check(ctx)))
     if agent is not None:
         report.checks.append(_guarded("agent-source", lambda: _agent_source(ctx, Path(agent))))
-        report.checks.append(_guarded("agent-fidelity", lambda: _agent_fidelity(ctx, Path(agent), trust, episodes, seed)))
+        report.checks.append(_guarded("agent-fidelity", lambda: _agent_fidelity(ctx, Path(agent), trust, episodes, seed, vecnormalize)))
     return report
 
 

@@ -20,11 +20,12 @@ import numpy as np
 import torch
 
 from pwconvert import BUNDLE_FORMAT_VERSION, __version__
-from pwconvert.agents import BlackBox, load_black_box
+from pwconvert.actions import ActionMap
+from pwconvert.agents import BlackBox, check_spaces, load_black_box
 from pwconvert.bundle import MODEL, BundleContents, slug, write_bundle
 from pwconvert.envs import can_render, make_env, spaces_of
 from pwconvert.errors import AgentError, ValidationFailed
-from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL, ExportCheck, check_export, export_policy
+from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL, ExportCheck, LatentProbe, check_export, export_policy, torch_outputs
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.model import ExportedPolicy
 from pwconvert.modelcard import render_model_card
@@ -34,7 +35,7 @@ from pwconvert.rollout import Trajectories, random_policy, run_episodes
 from pwconvert.runtime import make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
-from pwconvert.train import Splits, TrainResult, imitation_targets, split_rows, train_pwnet
+from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
 from pwconvert.validate import Report, validate_bundle
 
 SPLIT_PROBE_STATES = 256
@@ -73,7 +74,7 @@ class _Run:
 
     manifest: Manifest
     observation: ObservationSpace
-    action_space: ActionSpace
+    actions: ActionMap
     black_box: BlackBox
     split_diff: float
     data: Trajectories
@@ -82,6 +83,7 @@ class _Run:
     weights: np.ndarray  # W' (M, P)
     trained: TrainResult
     policy: ExportedPolicy
+    probe: LatentProbe
     export_check: ExportCheck
     evaluation: dict[str, Any] | None
 
@@ -93,6 +95,7 @@ def wrap(
     seed: int | None = None,
     trust: bool = False,
     show_progress: bool = False,
+    vecnormalize: str | Path | None = None,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails."""
     stage = _Stages()
@@ -106,11 +109,12 @@ def wrap(
     check_manifest(manifest, observation, action_space)
 
     with stage("load"):
-        black_box = load_black_box(agent, manifest.agent, observation, trust)
-        split_diff = _check_against_env(black_box, manifest, action_space)
+        black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize)
+        split_diff = _check_against_env(black_box, manifest, observation, action_space)
+    actions = black_box.action_map(action_space)
 
     with stage("collect"):
-        data = _collect(black_box, manifest, action_space, show_progress)
+        data = _collect(black_box, manifest, actions, show_progress)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
 
     with stage("select"):
@@ -123,21 +127,22 @@ def wrap(
 
     with stage("train"):
         trained = train_pwnet(
-            prototype_latents, weights, activations, data.extras["latents"], imitation_targets(data.actions, action_space),
-            splits, manifest.training, action_space, show_progress,
+            prototype_latents, weights, activations, data.extras["latents"], actions.normalized(data.actions),
+            splits, manifest.training, actions, show_progress,
         )
-    policy = ExportedPolicy(trained.model, action_space).eval()
+    policy = ExportedPolicy(trained.model, actions).eval()
 
     with stage("export"):
         model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape))
-        export_check = check_export(model, black_box, policy, data.obs[splits.test])
+        probe = LatentProbe(model)
+        export_check = check_export(probe, black_box, policy, data.obs[splits.test])
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
         with stage("evaluate"):
-            evaluation = _evaluate(model, black_box, manifest, action_space, show_progress)
+            evaluation = _evaluate(model, black_box, manifest, actions, show_progress)
 
-    run = _Run(manifest, observation, action_space, black_box, split_diff, data, splits, prototypes, weights, trained, policy, export_check, evaluation)
+    run = _Run(manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe, export_check, evaluation)
     with stage("bundle"):
         meta = _bundle_meta(run)
         contents = BundleContents(
@@ -168,8 +173,9 @@ def wrap(
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds)
 
 
-def _check_against_env(black_box: BlackBox, manifest: Manifest, action_space: ActionSpace) -> float:
-    """The head must have one output per action, and the split must hold on real (random-policy) states."""
+def _check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
+    """The agent must fit the environment, and the split must hold on real (random-policy) states."""
+    check_spaces(black_box, observation, action_space, manifest.env.id)
     if black_box.output_size != action_space.size:
         raise AgentError(
             f"{black_box.path}: the agent's final layer '{black_box.head.name}' has {black_box.output_size} outputs but "
@@ -179,30 +185,30 @@ def _check_against_env(black_box: BlackBox, manifest: Manifest, action_space: Ac
     return black_box.verify_split(probe.obs, manifest.env.id)
 
 
-def _collect(black_box: BlackBox, manifest: Manifest, action_space: ActionSpace, show_progress: bool) -> Trajectories:
+def _collect(black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_progress: bool) -> Trajectories:
     spec = manifest.data
     total = spec.episodes if spec.episodes is not None else spec.steps
     with Progress("collecting", total=total, enabled=show_progress) as bar:
         return run_episodes(
-            manifest.env, lambda obs: black_box.act(obs, action_space), seed=spec.seed,
+            manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed,
             episodes=spec.episodes, steps=spec.steps, num_envs=spec.num_envs, progress=bar,
         )
 
 
-def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, action_space: ActionSpace, show_progress: bool) -> dict[str, Any]:
+def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_progress: bool) -> dict[str, Any]:
     """Reward of the exported graph and of the black box on the same fresh seeds, and fidelity where the graph goes."""
     session = make_session(model.SerializeToString())
     spec = manifest.evaluation
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
         ours = run_episodes(manifest.env, lambda obs: (session.run(["action"], {"obs": obs})[0], {}), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
-        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, action_space), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
-    expected, _ = black_box.act(ours.obs, action_space)
+        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
+    expected, _ = black_box.act(ours.obs, actions)
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
         "pwnet": ours.return_stats(),
         "black_box": theirs.return_stats(),
-        "fidelity_on_visited": action_space.fidelity(ours.actions, expected),
+        "fidelity_on_visited": actions.space.fidelity(ours.actions, expected),
         "visited_states": len(ours),
     }
 
@@ -235,22 +241,13 @@ def _test_vectors(run: _Run) -> dict[str, np.ndarray]:
     test = run.splits.test
     picks = test[np.linspace(0, len(test) - 1, min(TEST_VECTOR_STATES, len(test))).astype(int)]
     obs = np.concatenate([run.data.obs[picks], np.stack([p.state for p in run.prototypes])]).astype(np.float32)
-    z = run.black_box.latents(obs)
-    with torch.no_grad():
-        action, values, sims = (t.numpy() for t in run.policy(torch.as_tensor(z)))
-    return {
-        "obs": obs,
-        "latents": z,
-        "action": action,
-        "action_values": values,
-        "similarities": sims,
-        "prototype_rows": np.arange(len(picks), len(obs)),
-    }
+    z, _ = run.probe.run(obs)
+    return {"obs": obs, "latents": z, **torch_outputs(run.policy, z), "prototype_rows": np.arange(len(picks), len(obs))}
 
 
 def _bundle_meta(run: _Run) -> dict[str, Any]:
     """bundle.json, without the file hashes (the bundle writer adds them)."""
-    manifest, data, action_space, black_box = run.manifest, run.data, run.action_space, run.black_box
+    manifest, data, action_space, black_box = run.manifest, run.data, run.actions.space, run.black_box
     actions = []
     for i, spec in enumerate(manifest.actions):
         entry: dict[str, Any] = {"name": spec.name}
@@ -288,10 +285,12 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "head": black_box.head.name,
             "latent_size": black_box.latent_size,
             "split_check_max_abs_diff": run.split_diff,
+            "details": black_box.details,
         },
         "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs},
         "observation_space": run.observation.to_json(),
         "action_space": action_space.to_json(),
+        "action_map": run.actions.describe(),
         "actions": actions,
         "prototypes": protos,
         "model": {

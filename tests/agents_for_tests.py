@@ -55,3 +55,12 @@ class MatMulHeadAgent(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.body(obs) @ self.pi_weight.T + self.pi_bias
+
+
+def build_mlp_agent() -> MLPAgent:
+    """A factory for state dicts of MLPAgent (named in manifests as agents_for_tests:build_mlp_agent)."""
+    return MLPAgent()
+
+
+def broken_factory() -> MLPAgent:
+    raise RuntimeError("no GPU found")

@@ -10,9 +10,11 @@ import pytest
 import torch
 import yaml
 
+import pixel_envs
 from agents_for_tests import MLPAgent
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+pixel_envs.register()
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "cartpole"
@@ -51,6 +53,22 @@ def pickled_agent(tmp_path: Path) -> Path:
     path = tmp_path / "mlp_pickled.pt"
     torch.save(MLPAgent().eval(), path)
     return path
+
+
+@pytest.fixture(scope="session")
+def sb3_zoo(tmp_path_factory: pytest.TempPathFactory):
+    """`sb3_zoo(name)`: a small SB3 agent of tests/sb3_zoo.py, trained once per session."""
+    import sb3_zoo as zoo
+
+    folder = tmp_path_factory.mktemp("sb3")
+    trained: dict[str, zoo.Zoo] = {}
+
+    def get(name: str) -> zoo.Zoo:
+        if name not in trained:
+            trained[name] = zoo.train(name, folder)
+        return trained[name]
+
+    return get
 
 
 @pytest.fixture(scope="session")

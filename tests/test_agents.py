@@ -22,6 +22,9 @@ OBS4 = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf
 STATES = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32)
 
 
+FACTORY = AgentSpec(factory="agents_for_tests:build_mlp_agent")
+
+
 def _save_script(module: torch.nn.Module, path: Path) -> Path:
     torch.jit.script(module.eval()).save(str(path))
     return path
@@ -32,19 +35,41 @@ def _save_pickle(module: torch.nn.Module, path: Path) -> Path:
     return path
 
 
-FORMATS = {"torchscript": _save_script, "torch": _save_pickle}
+def _save_state_dict(module: torch.nn.Module, path: Path) -> Path:
+    torch.save(module.state_dict(), path)
+    return path
+
+
+def _save_onnx(module: torch.nn.Module, path: Path) -> Path:
+    """An older-opset ONNX file with its own input name, as other tools write them."""
+    torch.onnx.export(module.eval(), (torch.zeros(1, 4),), str(path), input_names=["state"], output_names=["logits"],
+                      dynamic_axes={"state": {0: "n"}}, opset_version=13, dynamo=False)
+    return path
+
+
+# saver, the format detected, the manifest's agent section; sb3 zips are covered in test_sb3.py
+FORMATS = {
+    "torchscript": (_save_script, "torchscript", AgentSpec()),
+    "pickled module": (_save_pickle, "torch", AgentSpec()),
+    "state dict + factory": (_save_state_dict, "torch", FACTORY),
+    "onnx": (_save_onnx, "onnx", AgentSpec()),
+}
 
 
 def test_every_supported_format_has_a_test() -> None:
-    assert set(FORMATS) == set(SUPPORTED)
+    import test_sb3
+
+    assert {fmt for _, fmt, _ in FORMATS.values()} | {"sb3"} == set(SUPPORTED)
+    assert test_sb3.test_rebuilt_policy_reproduces_sb3_predict
 
 
-@pytest.mark.parametrize("fmt", sorted(FORMATS))
-def test_split_reproduces_the_agent(fmt: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", sorted(FORMATS))
+def test_split_reproduces_the_agent(kind: str, tmp_path: Path) -> None:
     agent = MLPAgent(seed=3)
-    path = FORMATS[fmt](agent, tmp_path / "agent.pt")
+    save, fmt, spec = FORMATS[kind]
+    path = save(agent, tmp_path / "agent.bin")
     assert detect_format(path) == fmt
-    bb = load_black_box(path, AgentSpec(), OBS4, trust=True)
+    bb = load_black_box(path, spec, OBS4, trust=True)
     assert bb.format == fmt and bb.head.name == "head" and bb.latent_size == 32 and bb.output_size == 2
     assert [layer.name for layer in bb.layers] == ["body.0", "body.2", "head"]
     with torch.no_grad():
@@ -70,11 +95,47 @@ def test_pickled_module_loads_with_trust(pickled_agent: Path) -> None:
     assert load_black_box(pickled_agent, AgentSpec(), OBS4, trust=True).head.name == "head"
 
 
-def test_state_dict_explains_what_is_missing(tmp_path: Path) -> None:
-    path = tmp_path / "weights.pt"
-    torch.save(MLPAgent().state_dict(), path)
-    with pytest.raises(AgentError, match=r"holds a state dict \(6 tensors: body.0.weight"):
+def test_state_dict_needs_a_factory(tmp_path: Path) -> None:
+    path = _save_state_dict(MLPAgent(), tmp_path / "weights.pt")
+    with pytest.raises(AgentError, match=r"holds a state dict \(6 tensors: body.0.weight.*agent.factory"):
         load_black_box(path, AgentSpec(), OBS4)
+
+
+def test_state_dict_nested_in_a_training_checkpoint(tmp_path: Path) -> None:
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"epoch": 3, "state_dict": MLPAgent(seed=4).state_dict()}, path)
+    assert load_black_box(path, FACTORY, OBS4).verify_split(STATES, "test states") < 1e-5
+
+
+@pytest.mark.parametrize(
+    "factory, message",
+    [
+        ("no_such_module:build", "module 'no_such_module' not found"),
+        ("agents_for_tests:missing", "has no 'missing'"),
+        ("agents_for_tests:broken_factory", "failed when called without arguments: no GPU found"),
+        ("agents_for_tests:MatMulHeadAgent", r"does not fit the module.*Missing key\(s\) in state_dict: \"pi_weight\""),
+    ],
+)
+def test_factory_errors(factory: str, message: str, tmp_path: Path) -> None:
+    path = _save_state_dict(MLPAgent(), tmp_path / "weights.pt")
+    with pytest.raises(AgentError, match=message):
+        load_black_box(path, AgentSpec(factory=factory), OBS4)
+
+
+def test_factory_module_beside_the_manifest(tmp_path: Path) -> None:
+    (tmp_path / "my_policy.py").write_text("from agents_for_tests import MLPAgent\n\ndef build():\n    return MLPAgent()\n")
+    path = _save_state_dict(MLPAgent(seed=9), tmp_path / "weights.pt")
+    bb = load_black_box(path, AgentSpec(factory="my_policy:build", base_dir=tmp_path), OBS4)
+    assert bb.details == {"factory": "my_policy:build"}
+
+
+def test_onnx_black_box_keeps_working_on_other_batches(tmp_path: Path) -> None:
+    path = _save_onnx(MatMulHeadAgent(), tmp_path / "agent.onnx")
+    bb = load_black_box(path, AgentSpec(), OBS4)
+    assert bb.format == "onnx" and bb.latent_size == 16
+    assert bb.verify_split(STATES[:33], "test states") < 1e-5
+    with pytest.raises(AgentError, match=r"takes observations of shape \(4,\); the environment's have shape \(3,\)"):
+        load_black_box(path, AgentSpec(), ObservationSpace((3,), np.zeros(3, np.float32), np.ones(3, np.float32)))
 
 
 def test_output_after_the_head_is_rejected_with_candidates(tmp_path: Path) -> None:
@@ -125,8 +186,12 @@ def test_format_mismatch_and_unknown_files(tmp_path: Path, torchscript_agent: Pa
         load_black_box(torchscript_agent, AgentSpec(format="torch"), OBS4)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"hello, not a model")
-    with pytest.raises(AgentError, match="not a checkpoint pwconvert recognises"):
+    with pytest.raises(AgentError, match="not a checkpoint pwconvert recognises.*Expected a TorchScript module.*stable-baselines3 zip.*ONNX model"):
         detect_format(junk)
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    with pytest.raises(AgentError, match="nothing \\(the file is empty\\)"):
+        detect_format(empty)
     archive = tmp_path / "other.zip"
     with zipfile.ZipFile(archive, "w") as z:
         z.writestr("notes.txt", "x")

@@ -40,23 +40,67 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
     ours = run_episodes(manifest.env, lambda obs: (bundle.act(obs), {}), seed=500, episodes=30)
     _, space = spaces_of(make_env(manifest.env), manifest.env)
     black_box = load_black_box(EXAMPLE_AGENT, manifest.agent, bundle.observation_space)
-    theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, space), seed=500, episodes=30)
+    actions = black_box.action_map(space)
+    theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=500, episodes=30)
     assert ours.return_stats()["mean"] >= 0.97 * theirs.return_stats()["mean"]
-    expected, _ = black_box.act(ours.obs, space)
+    expected, _ = black_box.act(ours.obs, actions)
     assert space.fidelity(ours.actions, expected) >= 0.985
 
 
 def test_inspect_shows_the_split(torchscript_agent: Path) -> None:
     result = runner.invoke(app, ["inspect", str(torchscript_agent), "--env", "CartPole-v1"])
     assert result.exit_code == 0, result.output
-    for text in ("torchscript", "head (32 -> 2)", "latent size", "(4,)", "discrete"):
+    for text in ("torchscript", "head (32 -> 2)", "latent size", "(4,) float32", "discrete"):
         assert text in result.output
 
 
 def test_inspect_without_an_env_reads_the_input_size_off_the_first_layer(torchscript_agent: Path) -> None:
     result = runner.invoke(app, ["inspect", str(torchscript_agent)])
     assert result.exit_code == 0, result.output
-    assert "(4,) (from the first layer)" in result.output and "random inputs" in result.output
+    assert "(4,) (the graph's input)" in result.output and "random inputs" in result.output
+
+
+def test_inspect_a_state_dict_and_an_onnx_file(tmp_path: Path) -> None:
+    import torch
+
+    from agents_for_tests import MLPAgent
+
+    torch.save(MLPAgent().state_dict(), tmp_path / "weights.pt")
+    torch.onnx.export(MLPAgent().eval(), (torch.zeros(2, 4),), str(tmp_path / "agent.onnx"), dynamic_axes={"obs": {0: "b"}}, input_names=["obs"], dynamo=False)
+    for args in (["weights.pt", "--factory", "agents_for_tests:build_mlp_agent"], ["agent.onnx"]):
+        result = runner.invoke(app, ["inspect", str(tmp_path / args[0]), *args[1:], "--env", "CartPole-v1"])
+        assert result.exit_code == 0, result.output
+        text = " ".join(result.output.split())
+        for field in ("head (32 -> 2)", "latent size │ 32", "(4,) float32", "'discrete', 'n': 2"):
+            assert field in text, field
+
+
+@pytest.mark.parametrize("kind", ["state dict", "onnx"])
+def test_wrap_and_validate_other_torch_formats(kind: str, tmp_path: Path) -> None:
+    import torch
+
+    from agents_for_tests import MLPAgent
+
+    agent = MLPAgent(seed=1).eval()
+    if kind == "onnx":
+        path = tmp_path / "agent.onnx"
+        torch.onnx.export(agent, (torch.zeros(2, 4),), str(path), input_names=["x"], dynamic_axes={"x": {0: "b"}}, opset_version=17, dynamo=False)
+        section = {"format": "onnx", "head": None}
+    else:
+        path = tmp_path / "weights.pt"
+        torch.save(agent.state_dict(), path)
+        section = {"format": "torch", "head": "head", "factory": "agents_for_tests:build_mlp_agent"}
+    actions = [
+        {"name": "left", "prototypes": [{"name": "first state", "weight": 1.0, "state": {"index": 0}}]},
+        {"name": "right", "prototypes": [{"name": "second state", "weight": 1.0, "state": {"index": 1}}]},
+    ]
+    manifest = quick_manifest(tmp_path / "m.yaml", agent=section, actions=actions)
+    result = runner.invoke(app, ["wrap", str(path), str(manifest), "-o", str(tmp_path / "out"), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    bundle = tmp_path / "out" / "cartpole.pwnet"
+    check = runner.invoke(app, ["validate", str(bundle), "--agent", str(path), "--episodes", "2"])
+    assert check.exit_code == 0, check.output
+    assert json.loads((bundle / "bundle.json").read_text())["source_agent"]["format"] == section["format"]
 
 
 def test_pickled_agent_needs_the_trust_flag(pickled_agent: Path, tmp_path: Path) -> None:

@@ -11,8 +11,9 @@ from onnx import numpy_helper
 
 from pwconvert.agents import load_black_box
 from pwconvert.errors import ExportError
-from pwconvert.export import check_export, export_policy
+from pwconvert.export import LatentProbe, check_export, export_policy
 from pwconvert.manifest import AgentSpec
+from pwconvert.actions import ActionMap
 from pwconvert.model import ExportedPolicy, PWNet
 from pwconvert.runtime import OUTPUTS, make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
@@ -30,7 +31,7 @@ def _policy(black_box, space: ActionSpace, activations: tuple[str, ...]) -> Expo
     z = black_box.latents(STATES[:3])
     weights = torch.tensor([[1.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
     net = PWNet(torch.as_tensor(z), weights, activations, 6, 1e-5)
-    return ExportedPolicy(net, space).eval()
+    return ExportedPolicy(net, ActionMap(space)).eval()
 
 
 @pytest.mark.parametrize("kind", sorted(SPACES))
@@ -39,7 +40,7 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
     black_box = load_black_box(torchscript_agent, AgentSpec(), OBS4)
     policy = _policy(black_box, space, activations)
     model = export_policy(black_box, policy, {"action_names": ["a", "b"]})
-    check = check_export(model, black_box, policy, STATES)
+    check = check_export(LatentProbe(model), black_box, policy, STATES)
     assert check.states == 200 and check.action_mismatches == 0
     assert max(check.max_abs_diff.values()) < 1e-4 and check.tolerance_used < 1.0
 
@@ -70,4 +71,4 @@ def test_a_graph_that_differs_from_torch_is_refused(torchscript_agent: Path) -> 
     values += np.random.default_rng(0).normal(0.0, 0.05, values.shape).astype(values.dtype)  # not a constant shift: layer norm would cancel that
     target.CopyFrom(numpy_helper.from_array(values, target.name))
     with pytest.raises(ExportError, match=r"does not reproduce the torch wrapper on 200 held-out states.*No bundle was written"):
-        check_export(model, black_box, policy, STATES)
+        check_export(LatentProbe(model), black_box, policy, STATES)

@@ -7,6 +7,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from pwconvert.actions import ActionMap
 from pwconvert.model import ExportedPolicy, PWNet
 from pwconvert.spaces import ActionSpace
 
@@ -74,7 +75,7 @@ def test_cached_prototypes_give_the_same_outputs() -> None:
 def test_continuous_activations_and_clipping() -> None:
     net = _net(activations=("tanh", "relu"))
     space = ActionSpace("box", 2, low=np.array([-0.5, 0.0], np.float32), high=np.array([0.5, 0.3], np.float32))
-    policy = ExportedPolicy(net, space)
+    policy = ExportedPolicy(net, ActionMap(space))
     z = torch.randn(50, 8)
     action, values, sims = policy(z)
     expected = torch.stack([torch.tanh(values[:, 0]), torch.relu(values[:, 1])], dim=1)
@@ -83,7 +84,7 @@ def test_continuous_activations_and_clipping() -> None:
 
 
 def test_discrete_action_is_argmax_plus_start() -> None:
-    policy = ExportedPolicy(_net(), ActionSpace("discrete", 2, start=3))
+    policy = ExportedPolicy(_net(), ActionMap(ActionSpace("discrete", 2, start=3)))
     action, values, _ = policy(torch.randn(20, 8))
     assert action.dtype == torch.int64
     torch.testing.assert_close(action, values.argmax(dim=1) + 3)

@@ -1,10 +1,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pwconvert.manifest import TrainingConfig
 from pwconvert.spaces import ActionSpace
-from pwconvert.train import imitation_targets, split_rows, train_pwnet
+from pwconvert.actions import ActionMap
+from pwconvert.train import split_rows, train_pwnet
 
 DISCRETE = ActionSpace("discrete", 3)
 BOX = ActionSpace("box", 1, low=np.array([-1.0], np.float32), high=np.array([1.0], np.float32))
@@ -48,12 +50,12 @@ def _fit(latents: np.ndarray, targets: np.ndarray, space: ActionSpace, activatio
         protos = latents[:2]
     weights = np.eye(space.size, dtype=np.float32) if space.discrete else np.array([[1.0, -1.0]], np.float32)
     config = TrainingConfig(prototype_size=8, epochs=epochs, batch_size=128, seed=seed)
-    return train_pwnet(protos, weights, activations, latents, targets, splits, config, space)
+    return train_pwnet(protos, weights, activations, latents, targets, splits, config, ActionMap(space))
 
 
 def test_training_imitates_a_discrete_black_box() -> None:
     z, labels = _clusters()
-    result = _fit(z, imitation_targets(labels, DISCRETE), DISCRETE)
+    result = _fit(z, ActionMap(DISCRETE).normalized(labels), DISCRETE)
     assert result.metric == "accuracy"
     assert result.fidelity["test"] > 0.97 and result.fidelity["train"] > 0.97
     assert 1 <= result.best_epoch <= 8 and len(result.history) == 8
@@ -72,11 +74,22 @@ def test_training_imitates_a_continuous_black_box() -> None:
     rng = np.random.default_rng(0)
     z = rng.normal(size=(3000, 8)).astype(np.float32)
     target = np.tanh(z[:, :1] - 0.5 * z[:, 1:2]).astype(np.float32)
-    result = _fit(z, imitation_targets(target, BOX), BOX, activations=("tanh",), epochs=10)
+    result = _fit(z, ActionMap(BOX).normalized(target), BOX, activations=("tanh",), epochs=10)
     assert result.metric == "mse"
     assert result.fidelity["test"] < 0.1 * float(np.var(target))
 
 
-def test_discrete_targets_are_action_indices() -> None:
-    assert imitation_targets(np.array([3, 4, 5]), ActionSpace("discrete", 3, start=3)).tolist() == [0, 1, 2]
-    assert imitation_targets(np.array([[0.5]], np.float64), BOX).dtype == np.float32
+def test_rescaled_actions_are_learned_before_the_affine_map_and_scored_in_env_units() -> None:
+    """An SB3 SAC-like black box: actions tanh(y) unscaled onto [-2, 2]; the wrapper learns tanh(y) itself."""
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=(3000, 8)).astype(np.float32)
+    wide = ActionMap(ActionSpace("box", 1, low=np.array([-2.0], np.float32), high=np.array([2.0], np.float32)), squash="tanh", rescale=True)
+    env_actions = wide.black_box_actions(z[:, :1] - 0.5 * z[:, 1:2])
+    targets = wide.normalized(env_actions)
+    np.testing.assert_allclose(targets, np.tanh(z[:, :1] - 0.5 * z[:, 1:2]), rtol=1e-5, atol=1e-6)
+    episode = np.repeat(np.arange(30), 100)
+    splits = split_rows(episode, 0.2, 0.1, 0)
+    config = TrainingConfig(prototype_size=8, epochs=10, batch_size=128, seed=0)
+    result = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, wide)
+    narrow = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, ActionMap(BOX))
+    assert result.fidelity["test"] == pytest.approx(4 * narrow.fidelity["test"], rel=1e-3)  # scale 2: MSE x 4

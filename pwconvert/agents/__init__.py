@@ -7,23 +7,27 @@ from pathlib import Path
 
 import numpy as np
 
-from pwconvert.agents.blackbox import BlackBox, split_graph
+from pwconvert.agents.blackbox import BlackBox
 from pwconvert.agents.onnx_graph import LinearLayer
-from pwconvert.errors import AgentError
+from pwconvert.errors import AgentError, EnvironmentSpecError
 from pwconvert.manifest import AgentSpec
-from pwconvert.runtime import sha256_file
-from pwconvert.spaces import ObservationSpace
+from pwconvert.spaces import ActionSpace, ObservationSpace
 
-__all__ = ["BlackBox", "LinearLayer", "detect_format", "load_black_box"]
+__all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_spaces", "detect_format", "load_black_box"]
 
-SUPPORTED = ("torchscript", "torch")
+SUPPORTED = ("torchscript", "torch", "sb3", "onnx")
 _PICKLE_PROTOCOL_MARK = b"\x80"
+_EXPECTED = (
+    "Expected a TorchScript module (torch.jit.save), a torch.save'd module or state dict, a stable-baselines3 "
+    "zip (model.save) or an ONNX model."
+)
 
 
 def detect_format(path: Path) -> str:
     """The checkpoint format, from the file's content (not its extension)."""
+    path = Path(path)
     if not path.is_file():
-        raise AgentError(f"{path}: agent checkpoint not found. Pass the path of a TorchScript or torch.save'd agent.")
+        raise AgentError(f"{path}: agent checkpoint not found. {_EXPECTED}")
     if zipfile.is_zipfile(path):
         try:
             with zipfile.ZipFile(path) as archive:
@@ -36,19 +40,14 @@ def detect_format(path: Path) -> str:
             return "torchscript"
         if any(n.endswith("data.pkl") for n in names):
             return "torch"
-        raise AgentError(
-            f"{path}: a zip archive, but not one pwconvert knows (found {', '.join(names[:4])}, ...). Expected a "
-            "TorchScript module (torch.jit.save) or a torch.save'd module."
-        )
+        raise AgentError(f"{path}: a zip archive, but not one pwconvert knows (found {', '.join(names[:4])}, ...). {_EXPECTED}")
     head = path.read_bytes()[:64]
     if head.startswith(_PICKLE_PROTOCOL_MARK):
         return "torch"  # torch.save in the legacy (non-zip) format
     if _looks_like_onnx(path):
         return "onnx"
-    raise AgentError(
-        f"{path}: not a checkpoint pwconvert recognises (it starts with bytes {head[:8].hex(' ')}). Expected a "
-        "TorchScript module (torch.jit.save) or a torch.save'd nn.Module."
-    )
+    shown = head[:8].hex(" ") if head else "nothing (the file is empty)"
+    raise AgentError(f"{path}: not a checkpoint pwconvert recognises (it starts with {shown}). {_EXPECTED}")
 
 
 def _looks_like_onnx(path: Path) -> bool:
@@ -60,29 +59,54 @@ def _looks_like_onnx(path: Path) -> bool:
         return False
 
 
-def load_black_box(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False) -> BlackBox:
+def load_black_box(
+    path: str | Path,
+    spec: AgentSpec,
+    observation: ObservationSpace | None,
+    trust: bool = False,
+    vecnormalize: str | Path | None = None,
+) -> BlackBox:
     """Load `path` as the manifest says and split it into encoder and head (not yet checked on real states).
 
-    Without an `observation` space the input is taken to be a vector as wide as the first linear layer.
+    `observation` is the environment's space; without it the input shape comes from the checkpoint.
+    `vecnormalize` (SB3 only) is a VecNormalize.save() file whose statistics join the graph.
     """
-    from pwconvert.agents import torch_agents
-
     path = Path(path)
     found = detect_format(path)
     if spec.format != "auto" and spec.format != found:
         raise AgentError(f"{path}: agent.format is '{spec.format}' but the file's content is a {found} checkpoint. Set agent.format to '{found}' or 'auto'.")
-    if found not in SUPPORTED:
-        raise AgentError(f"{path}: {found} checkpoints are not supported by this version of pwconvert; supported: {', '.join(SUPPORTED)}.")
-    module = torch_agents.load_torchscript(path) if found == "torchscript" else torch_agents.load_pickled_module(path, trust)
-    if observation is None:
-        first = torch_agents.first_linear(module)
-        if first is None:
-            raise AgentError(f"{path}: the agent does not start with a linear layer, so its input shape is unknown. Give the environment (--env ENV_ID).")
-        shape: tuple[int, ...] = (first[1],)
-    else:
-        shape = observation.shape
-    reference = torch_agents.module_reference(module, path)
-    reference(np.zeros((2, *shape), np.float32))  # a shape mismatch is reported here, plainly
-    model = torch_agents.module_to_onnx(module, shape, path)
-    encoder, head, layers = split_graph(model, spec.head, path)
-    return BlackBox(found, path, sha256_file(path), encoder, head, layers, reference)
+    if vecnormalize is not None and found != "sb3":
+        raise AgentError(f"--vecnormalize applies to stable-baselines3 zips; {path} is a {found} checkpoint. Fold the normalisation into the agent instead.")
+    if found == "sb3":
+        from pwconvert.agents.sb3 import load_sb3
+
+        return load_sb3(path, spec, observation, Path(vecnormalize) if vecnormalize is not None else None)
+    if found == "onnx":
+        from pwconvert.agents.onnx_agent import load_onnx
+
+        return load_onnx(path, spec, observation)
+    from pwconvert.agents.torch_agents import load_torch_black_box
+
+    return load_torch_black_box(path, found, spec, observation, trust)
+
+
+def check_observation(declared: ObservationSpace, observation: ObservationSpace, path: Path, env_id: str) -> None:
+    """The environment's observations must be the checkpoint's (or their channels-last form)."""
+    if observation.shape != declared.shape and not declared.channels_last_of_me(observation.shape):
+        raise EnvironmentSpecError(
+            f"{path}: the agent was trained on observations of shape {declared.shape}, but {env_id} gives "
+            f"{observation.shape}. Check env.id and env.kwargs (and the wrappers the agent was trained with)."
+        )
+
+
+def check_spaces(black_box: BlackBox, observation: ObservationSpace, action_space: ActionSpace, env_id: str) -> None:
+    """Where the checkpoint declares its spaces (SB3), they must be the environment's."""
+    declared, acts = black_box.observation_space, black_box.action_space
+    if declared is not None:
+        check_observation(declared, observation, black_box.path, env_id)
+    if acts is not None:
+        same = acts.kind == action_space.kind and acts.size == action_space.size and acts.start == action_space.start
+        if same and not acts.discrete:
+            same = np.allclose(acts.low, action_space.low) and np.allclose(acts.high, action_space.high)
+        if not same:
+            raise EnvironmentSpecError(f"{black_box.path}: the agent was trained on actions {acts.to_json()}, but {env_id} has {action_space.to_json()}. Check env.id and env.kwargs.")

@@ -16,7 +16,8 @@ import onnx
 from pwconvert.agents.onnx_graph import LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
 from pwconvert.errors import AgentError
 from pwconvert.runtime import make_session
-from pwconvert.spaces import ActionSpace
+from pwconvert.actions import ActionMap
+from pwconvert.spaces import ActionSpace, ObservationSpace
 
 # Split check: head(f_enc(s)) against the agent's own output on real states.
 SPLIT_RTOL = 1e-4
@@ -37,6 +38,16 @@ class BlackBox:
     """Every linear layer found, for messages and `inspect`."""
     reference: Callable[[np.ndarray], np.ndarray]
     """The agent's own forward pass (obs batch -> output), used only to check the split."""
+    squash: str = "identity"
+    """What the agent applies to its head output before acting (SB3 SAC/TD3: tanh)."""
+    rescale: bool = False
+    """Whether the agent maps [-1, 1] onto the action bounds (SB3 SAC/TD3)."""
+    observation_space: ObservationSpace | None = None
+    """The observation space the checkpoint declares (SB3), else None: the environment's is used."""
+    action_space: ActionSpace | None = None
+    """The action space the checkpoint declares (SB3), else None."""
+    details: dict[str, str] = field(default_factory=dict)
+    """Format-specific facts for `inspect` (algorithm, policy, preprocessing)."""
     _session: object = field(default=None, repr=False)
 
     @property
@@ -57,11 +68,15 @@ class BlackBox:
         """W z + b: the black box's output from its latent."""
         return z @ self.head.weight.T + self.head.bias
 
-    def act(self, obs: np.ndarray, action_space: ActionSpace) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def action_map(self, space: ActionSpace) -> ActionMap:
+        """How this agent turns head outputs into actions of `space`."""
+        return ActionMap(space, self.squash, self.rescale)
+
+    def act(self, obs: np.ndarray, actions: ActionMap) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The black box's own env actions for a batch, with its latents and outputs (a rollout Policy)."""
         z = self.latents(obs)
         y = self.head_outputs(z)
-        return action_space.to_env(y), {"latents": z, "outputs": y}
+        return actions.black_box_actions(y), {"latents": z, "outputs": y}
 
     def verify_split(self, obs: np.ndarray, where: str) -> float:
         """Check on real states that head(f_enc(s)) equals the agent's output; return the max difference."""

@@ -116,7 +116,7 @@ def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
     else:
         sub = onnx.utils.Extractor(inferred).extract_model(inputs, [latent])
     if latent != LATENT:
-        _rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
+        rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
         sub.graph.node.append(helper.make_node("Identity", [latent], [LATENT], name="pwconvert_latent"))
     dims = [d.dim_param or d.dim_value for d in _dims(inferred, latent)]
     del sub.graph.output[:]
@@ -124,13 +124,17 @@ def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
     return sub
 
 
-def _rename_tensor(graph: onnx.GraphProto, old: str, new: str) -> None:
+def rename_tensor(graph: onnx.GraphProto, old: str, new: str) -> None:
+    """Rename tensor `old` everywhere in `graph`: nodes, initializers, inputs, outputs and value infos."""
     for node in graph.node:
         node.input[:] = [new if x == old else x for x in node.input]
         node.output[:] = [new if x == old else x for x in node.output]
     for tensor in graph.initializer:
         if tensor.name == old:
             tensor.name = new
+    for info in [*graph.input, *graph.output, *graph.value_info]:
+        if info.name == old:
+            info.name = new
 
 
 def _dims(inferred: onnx.ModelProto, name: str) -> list[onnx.TensorShapeProto.Dimension]:

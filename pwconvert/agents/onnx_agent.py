@@ -1,0 +1,72 @@
+"""ONNX black boxes: the graph is split at its final linear layer and its encoder subgraph reused as it is.
+
+The graph's single input is renamed `obs` (the bundle's contract), its opset raised to pwconvert's when older,
+and its batch axis made dynamic; the full graph, run by onnxruntime, is the reference the split is checked on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import version_converter
+
+from pwconvert.agents.blackbox import BlackBox, split_graph
+from pwconvert.agents.onnx_graph import rename_tensor
+from pwconvert.errors import AgentError
+from pwconvert.manifest import AgentSpec
+from pwconvert.runtime import make_session, sha256_file
+from pwconvert.spaces import ObservationSpace
+from pwconvert.torch_onnx import IR_VERSION, OPSET
+
+
+def _prepare(model: onnx.ModelProto, path: Path) -> onnx.ModelProto:
+    initializers = {t.name for t in model.graph.initializer}
+    inputs = [i for i in model.graph.input if i.name not in initializers]
+    if len(inputs) != 1:
+        raise AgentError(f"{path}: the graph has {len(inputs)} inputs ({', '.join(i.name for i in inputs)}); pwconvert needs one, the observation.")
+    if inputs[0].type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
+        found = onnx.TensorProto.DataType.Name(inputs[0].type.tensor_type.elem_type)
+        raise AgentError(f"{path}: the graph's input '{inputs[0].name}' is {found}; pwconvert needs float32 observations. Export the agent with a float input.")
+    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), OPSET)
+    if opset > OPSET:
+        raise AgentError(f"{path}: the graph uses ONNX opset {opset}; pwconvert builds bundles at opset {OPSET}. Export the agent at opset {OPSET} or lower.")
+    if opset < OPSET:
+        try:
+            model = version_converter.convert_version(model, OPSET)
+        except Exception as exc:  # noqa: BLE001 - the converter raises several types
+            raise AgentError(f"{path}: cannot convert the graph from opset {opset} to {OPSET} ({exc}). Export it at opset {OPSET}.") from None
+    model.ir_version = max(model.ir_version, IR_VERSION)
+    if inputs[0].name != "obs":
+        rename_tensor(model.graph, inputs[0].name, "obs")
+    batch = model.graph.input[[i.name for i in model.graph.input].index("obs")].type.tensor_type.shape.dim[0]
+    batch.Clear()
+    batch.dim_param = "batch"
+    return model
+
+
+def load_onnx(path: Path, spec: AgentSpec, observation: ObservationSpace | None) -> BlackBox:
+    try:
+        model = onnx.load(str(path))
+    except Exception as exc:  # noqa: BLE001 - protobuf and external-data errors
+        raise AgentError(f"{path}: cannot be read as ONNX ({exc}).") from None
+    model = _prepare(model, path)
+    dims = [d.dim_value or None for d in model.graph.input[0].type.tensor_type.shape.dim[1:]]
+    if observation is not None and tuple(dims) != observation.shape and None not in dims:
+        raise AgentError(f"{path}: the graph takes observations of shape {tuple(dims)}; the environment's have shape {observation.shape}.")
+    try:
+        session = make_session(model.SerializeToString())
+    except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail/InvalidGraph
+        raise AgentError(f"{path}: onnxruntime cannot load the graph ({exc}).") from None
+    output = model.graph.output[0].name
+
+    def reference(obs: np.ndarray) -> np.ndarray:
+        try:
+            return session.run([output], {"obs": np.ascontiguousarray(obs, dtype=np.float32)})[0]
+        except Exception as exc:  # noqa: BLE001 - e.g. a batch size fixed inside the graph
+            raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from None
+
+    reference(np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32))
+    encoder, head, layers = split_graph(model, spec.head, path)
+    return BlackBox("onnx", path, sha256_file(path), encoder, head, layers, reference, details={"opset": str(OPSET)})

@@ -1,0 +1,64 @@
+"""Compare a bundle's outputs with reference outputs, with tolerances that follow float32 error.
+
+Similarities are compared element-wise (atol + rtol * |sim|). An action value a' = sum_j W'_j sim_j can be
+small while its terms are large (a +1 and a -1 prototype cancel), so its tolerance scales with the terms:
+atol + rtol * sum_j |W'_j sim_j|. A continuous action offset + scale * act(a') inherits scale times that
+(every activation pwconvert offers has slope at most 1). A discrete action is compared only where the best
+action value leads the next by more than twice its tolerance. Numpy only: `validate` runs without torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Comparison:
+    max_abs_diff: dict[str, float] = field(default_factory=dict)
+    tolerance_used: float = 0.0
+    """Largest |difference| / tolerance over all compared entries: below 1 passes."""
+    action_mismatches: int = 0
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return not self.problems
+
+
+def compare_outputs(
+    got: dict[str, np.ndarray],
+    expected: dict[str, np.ndarray],
+    weights: np.ndarray,
+    scale: np.ndarray | None,
+    rtol: float,
+    atol: float,
+) -> Comparison:
+    """`weights` is W' (M, P); `scale` the continuous action scale (M,), None for discrete actions."""
+    result = Comparison()
+    sims = expected["similarities"]
+    tolerances = {
+        "similarities": atol + rtol * np.abs(sims),
+        "action_values": atol + rtol * (np.abs(sims) @ np.abs(weights).T),
+    }
+    if scale is not None:
+        tolerances["action"] = atol + scale * tolerances["action_values"]
+    for name, tolerance in tolerances.items():
+        gap = np.abs(got[name].astype(np.float64) - expected[name])
+        result.max_abs_diff[name] = float(gap.max()) if gap.size else 0.0
+        result.tolerance_used = max(result.tolerance_used, float(np.max(gap / tolerance)) if gap.size else 0.0)
+        over = int(np.sum(np.any(gap > tolerance, axis=-1) if gap.ndim > 1 else gap > tolerance))
+        if over:
+            result.problems.append(f"{name} differ beyond tolerance on {over} states (max |difference| {result.max_abs_diff[name]:.3g})")
+    if scale is None:
+        values = expected["action_values"]
+        ordered = np.sort(values, axis=1)
+        margin = ordered[:, -1] - ordered[:, -2] if values.shape[1] > 1 else np.full(len(values), np.inf)
+        decided = margin > 2 * tolerances["action_values"].max(axis=1)
+        result.action_mismatches = int(np.sum((got["action"] != expected["action"]) & decided))
+        if result.action_mismatches:
+            result.problems.append(f"{result.action_mismatches} actions differ")
+    if scale is not None:
+        result.action_mismatches = int(np.sum(np.any(np.abs(got["action"] - expected["action"]) > tolerances["action"], axis=1)))
+    return result
