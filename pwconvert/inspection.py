@@ -11,8 +11,8 @@ from pwconvert.agents import load_black_box
 from pwconvert.agents.blackbox import layer_list
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.manifest import AgentSpec, EnvSpec
-from pwconvert.spaces import ObservationSpace
 from pwconvert.rollout import random_policy, run_episodes
+from pwconvert.spaces import ObservationSpace
 
 PROBE_STATES = 256
 

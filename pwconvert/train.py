@@ -15,10 +15,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pwconvert.actions import ActionMap
 from pwconvert.manifest import TrainingConfig
 from pwconvert.model import PWNet
 from pwconvert.progress import Progress
-from pwconvert.actions import ActionMap
 
 _EVAL_CHUNK = 65536
 _MIN_EPISODES_FOR_EPISODE_SPLIT = 5

@@ -25,12 +25,25 @@ from pwconvert.agents import BlackBox, check_spaces, load_black_box
 from pwconvert.bundle import MODEL, BundleContents, slug, write_bundle
 from pwconvert.envs import can_render, make_env, spaces_of
 from pwconvert.errors import AgentError, ValidationFailed
-from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL, ExportCheck, LatentProbe, check_export, export_policy, torch_outputs
+from pwconvert.export import (
+    EXPORT_ATOL,
+    EXPORT_RTOL,
+    ExportCheck,
+    LatentProbe,
+    check_export,
+    export_policy,
+    torch_outputs,
+)
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.model import ExportedPolicy
 from pwconvert.modelcard import render_model_card
 from pwconvert.progress import Progress
-from pwconvert.prototypes import Prototype, check_manifest, prototype_image, select_prototypes
+from pwconvert.prototypes import (
+    Prototype,
+    check_manifest,
+    prototype_image,
+    select_prototypes,
+)
 from pwconvert.rollout import Trajectories, random_policy, run_episodes
 from pwconvert.runtime import make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace

@@ -6,11 +6,10 @@ import os
 import shutil
 from pathlib import Path
 
+import pixel_envs
 import pytest
 import torch
 import yaml
-
-import pixel_envs
 from agents_for_tests import MLPAgent
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

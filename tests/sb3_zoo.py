@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-
 import pixel_envs
 
 

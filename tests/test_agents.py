@@ -7,10 +7,16 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from agents_for_tests import (
+    BranchingAgent,
+    MatMulHeadAgent,
+    MLPAgent,
+    SoftmaxAgent,
+    TupleAgent,
+)
+from conftest import EXAMPLE_AGENT
 from onnx import TensorProto, helper, numpy_helper
 
-from agents_for_tests import BranchingAgent, MatMulHeadAgent, MLPAgent, SoftmaxAgent, TupleAgent
-from conftest import EXAMPLE_AGENT
 from pwconvert.agents import SUPPORTED, detect_format, load_black_box
 from pwconvert.agents.onnx_graph import extract_encoder, final_linear, linear_layers
 from pwconvert.errors import AgentError

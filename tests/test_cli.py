@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
 from typer.testing import CliRunner
 
-from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
 from pwconvert.cli import app
 from pwconvert.errors import ExportError
 
@@ -62,7 +62,6 @@ def test_inspect_without_an_env_reads_the_input_size_off_the_first_layer(torchsc
 
 def test_inspect_a_state_dict_and_an_onnx_file(tmp_path: Path) -> None:
     import torch
-
     from agents_for_tests import MLPAgent
 
     torch.save(MLPAgent().state_dict(), tmp_path / "weights.pt")
@@ -78,7 +77,6 @@ def test_inspect_a_state_dict_and_an_onnx_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kind", ["state dict", "onnx"])
 def test_wrap_and_validate_other_torch_formats(kind: str, tmp_path: Path) -> None:
     import torch
-
     from agents_for_tests import MLPAgent
 
     agent = MLPAgent(seed=1).eval()
@@ -158,8 +156,8 @@ def test_version() -> None:
 def test_continuous_actions_end_to_end(tmp_path: Path) -> None:
     """Pendulum-v1 (Box action in [-2, 2]): ideal +/- prototypes, clipping inside the graph, MSE fidelity."""
     import torch
-
     from agents_for_tests import MLPAgent
+
     from pwconvert.runtime import Bundle
 
     agent = tmp_path / "pendulum.pt"

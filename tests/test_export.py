@@ -9,11 +9,11 @@ import pytest
 import torch
 from onnx import numpy_helper
 
+from pwconvert.actions import ActionMap
 from pwconvert.agents import load_black_box
 from pwconvert.errors import ExportError
 from pwconvert.export import LatentProbe, check_export, export_policy
 from pwconvert.manifest import AgentSpec
-from pwconvert.actions import ActionMap
 from pwconvert.model import ExportedPolicy, PWNet
 from pwconvert.runtime import OUTPUTS, make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace

@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import EXAMPLE_MANIFEST
+
 from pwconvert.errors import ManifestError
 from pwconvert.manifest import default_name, load_manifest
 

@@ -6,12 +6,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import EXAMPLE_MANIFEST
 from PIL import Image
 
-from conftest import EXAMPLE_MANIFEST
 from pwconvert.errors import ManifestError
 from pwconvert.manifest import load_manifest
-from pwconvert.prototypes import check_manifest, observation_view, prototype_image, select_prototypes, state_chart
+from pwconvert.prototypes import (
+    check_manifest,
+    observation_view,
+    prototype_image,
+    select_prototypes,
+    state_chart,
+)
 from pwconvert.rollout import Trajectories
 from pwconvert.spaces import ActionSpace, ObservationSpace
 

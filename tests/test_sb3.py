@@ -13,16 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import quick_manifest
+from sb3_zoo import SPECS
 from typer.testing import CliRunner
 
-from conftest import quick_manifest
 from pwconvert.agents import load_black_box
+from pwconvert.cli import app
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.rollout import random_policy, run_episodes
-from pwconvert.cli import app
-from sb3_zoo import SPECS
 
 runner = CliRunner()
 NAMES = sorted(SPECS)

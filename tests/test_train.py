@@ -3,9 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pwconvert.actions import ActionMap
 from pwconvert.manifest import TrainingConfig
 from pwconvert.spaces import ActionSpace
-from pwconvert.actions import ActionMap
 from pwconvert.train import split_rows, train_pwnet
 
 DISCRETE = ActionSpace("discrete", 3)

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+from agents_for_tests import MLPAgent
+from conftest import EXAMPLE_AGENT
 from onnx import numpy_helper
 from typer.testing import CliRunner
 
-from agents_for_tests import MLPAgent
-from conftest import EXAMPLE_AGENT
 from pwconvert.bundle import file_hashes
 from pwconvert.cli import app
 from pwconvert.validate import validate_bundle

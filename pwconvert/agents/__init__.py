@@ -5,15 +5,13 @@ from __future__ import annotations
 import zipfile
 from pathlib import Path
 
-import numpy as np
-
-from pwconvert.agents.blackbox import BlackBox
+from pwconvert.agents.blackbox import BlackBox, check_observation, check_spaces
 from pwconvert.agents.onnx_graph import LinearLayer
-from pwconvert.errors import AgentError, EnvironmentSpecError
+from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
-from pwconvert.spaces import ActionSpace, ObservationSpace
+from pwconvert.spaces import ObservationSpace
 
-__all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_spaces", "detect_format", "load_black_box"]
+__all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box"]
 
 SUPPORTED = ("torchscript", "torch", "sb3", "onnx")
 _PICKLE_PROTOCOL_MARK = b"\x80"
@@ -88,25 +86,3 @@ def load_black_box(
     from pwconvert.agents.torch_agents import load_torch_black_box
 
     return load_torch_black_box(path, found, spec, observation, trust)
-
-
-def check_observation(declared: ObservationSpace, observation: ObservationSpace, path: Path, env_id: str) -> None:
-    """The environment's observations must be the checkpoint's (or their channels-last form)."""
-    if observation.shape != declared.shape and not declared.channels_last_of_me(observation.shape):
-        raise EnvironmentSpecError(
-            f"{path}: the agent was trained on observations of shape {declared.shape}, but {env_id} gives "
-            f"{observation.shape}. Check env.id and env.kwargs (and the wrappers the agent was trained with)."
-        )
-
-
-def check_spaces(black_box: BlackBox, observation: ObservationSpace, action_space: ActionSpace, env_id: str) -> None:
-    """Where the checkpoint declares its spaces (SB3), they must be the environment's."""
-    declared, acts = black_box.observation_space, black_box.action_space
-    if declared is not None:
-        check_observation(declared, observation, black_box.path, env_id)
-    if acts is not None:
-        same = acts.kind == action_space.kind and acts.size == action_space.size and acts.start == action_space.start
-        if same and not acts.discrete:
-            same = np.allclose(acts.low, action_space.low) and np.allclose(acts.high, action_space.high)
-        if not same:
-            raise EnvironmentSpecError(f"{black_box.path}: the agent was trained on actions {acts.to_json()}, but {env_id} has {action_space.to_json()}. Check env.id and env.kwargs.")

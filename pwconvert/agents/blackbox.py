@@ -13,10 +13,16 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from pwconvert.agents.onnx_graph import LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
-from pwconvert.errors import AgentError
-from pwconvert.runtime import make_session
 from pwconvert.actions import ActionMap
+from pwconvert.agents.onnx_graph import (
+    LinearLayer,
+    extract_encoder,
+    final_linear,
+    linear_layers,
+    producer_of,
+)
+from pwconvert.errors import AgentError, EnvironmentSpecError
+from pwconvert.runtime import make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 # Split check: head(f_enc(s)) against the agent's own output on real states.
@@ -128,3 +134,25 @@ def split_graph(model: onnx.ModelProto, head_name: str | None, path: Path) -> tu
             f"({head.shape}). Linear layers found: {found}. Set agent.head to '{head.name}' or leave it null."
         )
     return extract_encoder(model, head.input), head, layers
+
+
+def check_observation(declared: ObservationSpace, observation: ObservationSpace, path: Path, env_id: str) -> None:
+    """The environment's observations must be the checkpoint's (or their channels-last form)."""
+    if observation.shape != declared.shape and not declared.channels_last_of_me(observation.shape):
+        raise EnvironmentSpecError(
+            f"{path}: the agent was trained on observations of shape {declared.shape}, but {env_id} gives "
+            f"{observation.shape}. Check env.id and env.kwargs (and the wrappers the agent was trained with)."
+        )
+
+
+def check_spaces(black_box: BlackBox, observation: ObservationSpace, action_space: ActionSpace, env_id: str) -> None:
+    """Where the checkpoint declares its spaces (SB3), they must be the environment's."""
+    declared, acts = black_box.observation_space, black_box.action_space
+    if declared is not None:
+        check_observation(declared, observation, black_box.path, env_id)
+    if acts is not None:
+        same = acts.kind == action_space.kind and acts.size == action_space.size and acts.start == action_space.start
+        if same and not acts.discrete:
+            same = np.allclose(acts.low, action_space.low) and np.allclose(acts.high, action_space.high)
+        if not same:
+            raise EnvironmentSpecError(f"{black_box.path}: the agent was trained on actions {acts.to_json()}, but {env_id} has {action_space.to_json()}. Check env.id and env.kwargs.")

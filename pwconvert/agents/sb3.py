@@ -26,11 +26,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from pwconvert.agents.blackbox import BlackBox
+from pwconvert.agents.blackbox import BlackBox, check_observation
 from pwconvert.agents.safe_pickle import load_vecnormalize
 from pwconvert.agents.torch_agents import black_box_from_module, load_weights
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
+from pwconvert.runtime import sha256_file
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 FAMILIES = {
@@ -269,12 +270,10 @@ def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, 
     declared_obs, declared_act = declared_spaces(data, path)
     activation, normalize_images, squash_output = _policy_options(data, family, path)
     if observation is not None:
-        from pwconvert.agents import check_observation
-
         check_observation(declared_obs, observation, path, "the environment")
     env_obs = observation or declared_obs
     transpose = declared_obs.channels_last_of_me(env_obs.shape)
-    image = (env_obs if observation is not None else declared_obs).is_image
+    image = env_obs.is_image
     stats = load_vecnormalize(vecnormalize, env_obs.shape) if vecnormalize is not None else None
     pre = Preprocess(stats, transpose, scale_pixels=image and normalize_images)
     try:
@@ -298,8 +297,6 @@ def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, 
         "postprocessing": "argmax" if declared_act.discrete else ("tanh, unscale to bounds" if squash == "tanh" else "clip to bounds"),
     }
     if vecnormalize is not None:
-        from pwconvert.runtime import sha256_file
-
         details["vecnormalize_sha256"] = sha256_file(vecnormalize)
     return black_box_from_module(
         actor.eval(), env_obs.shape, "sb3", path, spec.head, squash=squash, rescale=squash == "tanh",
