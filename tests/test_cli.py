@@ -74,31 +74,41 @@ def test_inspect_a_state_dict_and_an_onnx_file(tmp_path: Path) -> None:
             assert field in text, field
 
 
-@pytest.mark.parametrize("kind", ["state dict", "onnx"])
-def test_wrap_and_validate_other_torch_formats(kind: str, tmp_path: Path) -> None:
+def _example_agent_as(kind: str, folder: Path) -> tuple[Path, dict]:
+    """The trained example agent re-saved in another format, with the manifest's agent section for it."""
     import torch
-    from agents_for_tests import MLPAgent
 
-    agent = MLPAgent(seed=1).eval()
+    from train_agent import CartPoleActor  # examples/cartpole, on sys.path for these tests
+
+    actor = CartPoleActor()
+    actor.load_state_dict(torch.jit.load(str(EXAMPLE_AGENT)).state_dict())
+    actor.eval()
     if kind == "onnx":
-        path = tmp_path / "agent.onnx"
-        torch.onnx.export(agent, (torch.zeros(2, 4),), str(path), input_names=["x"], dynamic_axes={"x": {0: "b"}}, opset_version=17, dynamo=False)
-        section = {"format": "onnx", "head": None}
-    else:
-        path = tmp_path / "weights.pt"
-        torch.save(agent.state_dict(), path)
-        section = {"format": "torch", "head": "head", "factory": "agents_for_tests:build_mlp_agent"}
-    actions = [
-        {"name": "left", "prototypes": [{"name": "first state", "weight": 1.0, "state": {"index": 0}}]},
-        {"name": "right", "prototypes": [{"name": "second state", "weight": 1.0, "state": {"index": 1}}]},
-    ]
-    manifest = quick_manifest(tmp_path / "m.yaml", agent=section, actions=actions)
-    result = runner.invoke(app, ["wrap", str(path), str(manifest), "-o", str(tmp_path / "out"), "--no-progress"])
+        path = folder / "agent.onnx"
+        torch.onnx.export(actor, (torch.zeros(2, 4),), str(path), input_names=["x"], dynamic_axes={"x": {0: "b"}}, opset_version=17, dynamo=False)
+        return path, {"format": "onnx", "head": None}
+    if kind == "pickled module":
+        path = folder / "agent.pt"
+        torch.save(actor, path)
+        return path, {"format": "torch", "head": "head"}
+    path = folder / "weights.pt"
+    torch.save(actor.state_dict(), path)
+    return path, {"format": "torch", "head": "head", "factory": "train_agent:CartPoleActor"}
+
+
+@pytest.mark.parametrize("kind", ["pickled module", "state dict", "onnx"])
+def test_the_example_agent_in_every_torch_format_wraps_and_validates(kind: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(EXAMPLE_AGENT.parent))
+    path, section = _example_agent_as(kind, tmp_path)
+    manifest = quick_manifest(tmp_path / "m.yaml", agent=section)
+    trust = ["--trust-checkpoint"] if kind == "pickled module" else []
+    result = runner.invoke(app, ["wrap", str(path), str(manifest), "-o", str(tmp_path / "out"), "--no-progress", *trust])
     assert result.exit_code == 0, result.output
     bundle = tmp_path / "out" / "cartpole.pwnet"
-    check = runner.invoke(app, ["validate", str(bundle), "--agent", str(path), "--episodes", "2"])
+    check = runner.invoke(app, ["validate", str(bundle), "--agent", str(path), "--episodes", "2", *trust])
     assert check.exit_code == 0, check.output
-    assert json.loads((bundle / "bundle.json").read_text())["source_agent"]["format"] == section["format"]
+    meta = json.loads((bundle / "bundle.json").read_text())
+    assert meta["source_agent"]["format"] == section["format"] and meta["source_agent"]["latent_size"] == 64
 
 
 def test_pickled_agent_needs_the_trust_flag(pickled_agent: Path, tmp_path: Path) -> None:

@@ -1,0 +1,34 @@
+"""The bundled examples, wrapped with their own manifests, reach the fidelity and reward the issues ask for."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conftest import ROOT
+from pwconvert.validate import validate_bundle
+from pwconvert.wrap import wrap
+
+LUNARLANDER = ROOT / "examples" / "lunarlander"
+
+
+def test_lunarlander_sb3_example(tmp_path: Path) -> None:
+    """The paper: PW-Net 216.94 against the black box's 212.94, accuracy 97.63%."""
+    result = wrap(LUNARLANDER / "agent.zip", LUNARLANDER / "manifest.yaml", tmp_path)
+    evaluation = result.evaluation
+    assert evaluation["episodes"] == 30
+    assert evaluation["pwnet"]["mean"] >= 0.95 * evaluation["black_box"]["mean"]
+    assert evaluation["black_box"]["mean"] >= 200  # a competent black box, or the comparison means little
+    assert evaluation["fidelity_on_visited"] >= 0.97
+    assert result.fidelity["test"] >= 0.97
+    meta = json.loads((result.bundle / "bundle.json").read_text())
+    assert meta["source_agent"]["format"] == "sb3" and meta["source_agent"]["head"] == "action_net"
+    assert validate_bundle(result.bundle, agent=LUNARLANDER / "agent.zip", episodes=5).passed
+
+
+def test_cartpole_example_meets_the_paper(example_wrap) -> None:
+    """The paper: 200/200 and 98.69%; here the black box scores 500, the maximum of CartPole-v1."""
+    evaluation = example_wrap.evaluation
+    assert evaluation["pwnet"]["mean"] >= 0.97 * evaluation["black_box"]["mean"]
+    assert example_wrap.fidelity["test"] >= 0.985
+    assert example_wrap.export.tolerance_used < 1.0
