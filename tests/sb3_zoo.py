@@ -33,6 +33,7 @@ SPECS = {
     "ppo-cnn": ("PPO", "CnnPolicy", "PWConvertDots-v0", {"n_steps": 32, "batch_size": 16, "n_epochs": 1}, 32),
     "dqn-cnn": ("DQN", "CnnPolicy", "PWConvertDots-v0", {"learning_starts": 20, "buffer_size": 200}, 60),
     "sac-cnn": ("SAC", "CnnPolicy", "PWConvertDotsContinuous-v0", {"learning_starts": 20, "buffer_size": 200}, 40),
+    "td3-cnn": ("TD3", "CnnPolicy", "PWConvertDotsContinuous-v0", {"learning_starts": 20, "buffer_size": 200}, 40),
 }
 
 

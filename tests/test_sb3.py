@@ -61,7 +61,8 @@ def test_rebuilt_policy_reproduces_sb3_predict(name: str, sb3_zoo) -> None:
 
 
 HEADS = {"ppo": "action_net", "a2c": "action_net", "dqn": "q_net.q_net.4", "ppo-box": "action_net", "a2c-box": "action_net",
-         "sac": "actor.mu", "td3": "actor.mu.4", "ppo-cnn": "action_net", "dqn-cnn": "q_net.q_net.0", "sac-cnn": "actor.mu"}
+         "sac": "actor.mu", "td3": "actor.mu.4", "ppo-cnn": "action_net", "dqn-cnn": "q_net.q_net.0", "sac-cnn": "actor.mu",
+         "td3-cnn": "actor.mu.4"}
 
 
 @pytest.mark.parametrize("name", NAMES)
