@@ -109,6 +109,14 @@ def test_wrap_then_validate(name: str, sb3_zoo, tmp_path: Path) -> None:
         assert meta["action_map"] == {"type": "affine+clip", "squash_of_black_box": "tanh", "offset": [0.0], "scale": [2.0]}
 
 
+def _rewrite_zip(source: Path, target: Path, change) -> Path:
+    """Copy an SB3 zip, passing each member's bytes through `change(name, content)`."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.namelist():
+            new.writestr(item, change(item, old.read(item)))
+    return target
+
+
 def _evil(marker: Path) -> bytes:
     """A pickle that creates `marker` when (and only when) it is unpickled."""
 
@@ -127,28 +135,23 @@ def test_a_zip_with_malicious_pickles_is_read_without_running_them(sb3_zoo, tmp_
     probe = tmp_path / "probe"
     subprocess.run([sys.executable, "-c", f"import pickle, base64; pickle.loads(base64.b64decode('{base64.b64encode(_evil(probe)).decode()}'))"], check=True)
     assert probe.exists()
-    evil_zip = tmp_path / "evil.zip"
-    with zipfile.ZipFile(zoo.path) as source, zipfile.ZipFile(evil_zip, "w") as target:
-        for item in source.namelist():
-            content = source.read(item)
-            if item == "data":
-                data = json.loads(content)
-                for value in data.values():
-                    if isinstance(value, dict) and ":serialized:" in value:
-                        value[":serialized:"] = payload
-                content = json.dumps(data).encode()
-            elif item in ("pytorch_variables.pth", "policy.optimizer.pth"):
-                content = _evil(marker)
-            target.writestr(item, content)
+
+    def poison_all_pickles(item: str, content: bytes) -> bytes:
+        if item == "data":
+            data = json.loads(content)
+            for value in data.values():
+                if isinstance(value, dict) and ":serialized:" in value:
+                    value[":serialized:"] = payload
+            return json.dumps(data).encode()
+        return _evil(marker) if item in ("pytorch_variables.pth", "policy.optimizer.pth") else content
+
+    evil_zip = _rewrite_zip(zoo.path, tmp_path / "evil.zip", poison_all_pickles)
     spec = EnvSpec("CartPole-v1")
     black_box = load_black_box(evil_zip, AgentSpec(), spaces_of(make_env(spec), spec)[0])
     assert black_box.head.name == "action_net"
     assert not marker.exists()
 
-    poisoned = tmp_path / "poisoned.zip"
-    with zipfile.ZipFile(zoo.path) as source, zipfile.ZipFile(poisoned, "w") as target:
-        for item in source.namelist():
-            target.writestr(item, _evil(marker) if item == "policy.pth" else source.read(item))
+    poisoned = _rewrite_zip(zoo.path, tmp_path / "poisoned.zip", lambda item, content: _evil(marker) if item == "policy.pth" else content)
     with pytest.raises(AgentError, match="policy.pth is not a plain state dict"):
         load_black_box(poisoned, AgentSpec(), None)
     assert not marker.exists()
@@ -193,15 +196,15 @@ def test_vecnormalize_statistics_join_the_graph(tmp_path: Path) -> None:
 
 def test_unsupported_policies_are_explained(sb3_zoo, tmp_path: Path) -> None:
     zoo = sb3_zoo("ppo")
-    custom = tmp_path / "custom.zip"
-    with zipfile.ZipFile(zoo.path) as source, zipfile.ZipFile(custom, "w") as target:
-        for item in source.namelist():
-            content = source.read(item)
-            if item == "data":
-                data = json.loads(content)
-                data["policy_class"]["__module__"] = "sb3_contrib.qrdqn.policies"
-                content = json.dumps(data).encode()
-            target.writestr(item, content)
+
+    def other_library(item: str, content: bytes) -> bytes:
+        if item != "data":
+            return content
+        data = json.loads(content)
+        data["policy_class"]["__module__"] = "sb3_contrib.qrdqn.policies"
+        return json.dumps(data).encode()
+
+    custom = _rewrite_zip(zoo.path, tmp_path / "custom.zip", other_library)
     with pytest.raises(AgentError, match="sb3_contrib.qrdqn.policies' is not supported.*PPO, A2C, DQN, SAC and TD3"):
         load_black_box(custom, AgentSpec(), None)
 
