@@ -93,10 +93,8 @@ def _wrap_table(result: Any) -> Table:
         table.add_row(f"reward, bundle ({ev['episodes']} episodes)", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
         table.add_row(f"{result.metric} on states the bundle visits", as_text(ev["fidelity_on_visited"]))
-    from pwconvert.export import EXPORT_ATOL, EXPORT_RTOL
-
     worst = max(result.export.max_abs_diff.values())
-    table.add_row(f"ONNX vs torch, max |diff| (tol {EXPORT_ATOL:g}+{EXPORT_RTOL:g}|x|)", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tol)")
+    table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tolerance)")
     for stage, seconds in result.timings.items():
         table.add_row(f"time: {stage}", f"{seconds:.2f} s")
     table.add_row("time: all stages", f"{sum(result.timings.values()):.2f} s")
