@@ -104,8 +104,9 @@ class LatentProbe:
 
 
 def torch_outputs(policy: ExportedPolicy, z: np.ndarray) -> dict[str, np.ndarray]:
+    """The trained PW-Net's outputs (its plain computation, not the export layout) on latents `z`."""
     with torch.no_grad():
-        return dict(zip(OUTPUTS, (t.numpy() for t in policy(torch.as_tensor(z)))))
+        return dict(zip(OUTPUTS, (t.numpy() for t in policy.reference(torch.as_tensor(z)))))
 
 
 def check_export(probe: LatentProbe, black_box: BlackBox, policy: ExportedPolicy, obs: np.ndarray) -> ExportCheck:

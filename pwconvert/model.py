@@ -100,8 +100,19 @@ class PWNet(nn.Module):
         return torch.stack([ACTIVATIONS[name](values[:, i]) for i, name in enumerate(self.activations)], dim=1)
 
 
+BLOCK_DIAGONAL_LIMIT = 1024
+"""Up to this many head units (P * D) the second layers run as one block-diagonal matmul, beyond as a batched one."""
+
+
 class ExportedPolicy(nn.Module):
-    """z -> (action, action_values, similarities), exactly the bundle's three outputs, prototypes cached."""
+    """z -> (action, action_values, similarities): the bundle's three outputs, laid out for a fast ONNX graph.
+
+    `forward` computes exactly PWNet's function in fewer, cheaper graph nodes (per-node dispatch dominates
+    at batch 1): all first layers are one matmul on stacked weights, the cached prototypes are folded into the
+    second layers' biases (h - p = W2 r + (b2 - p)), the second layers are one block-diagonal matmul while
+    small, and the squared distance per head is a matmul with a block-summing matrix. `reference` is the plain
+    PWNet computation the exported graph is checked against.
+    """
 
     def __init__(self, model: PWNet, actions: ActionMap) -> None:
         super().__init__()
@@ -113,11 +124,42 @@ class ExportedPolicy(nn.Module):
         if not self.discrete:
             for name, value in (("low", actions.space.low), ("high", actions.space.high), ("offset", actions.offset), ("scale", actions.scale)):
                 self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+        heads = model.heads
+        count, latent, size = heads.w1.shape
+        self.count, self.size = count, size
+        self.block_diagonal = count * size <= BLOCK_DIAGONAL_LIMIT
+        with torch.no_grad():
+            self.register_buffer("w1", heads.w1.permute(1, 0, 2).reshape(latent, count * size).clone())  # (L, P*D)
+            self.register_buffer("b1", heads.b1.reshape(count * size).clone())
+            shift = heads.b2 - model.cached_prototypes  # (P, D)
+            if self.block_diagonal:
+                self.register_buffer("w2", torch.block_diag(*heads.w2.unbind(0)).clone())  # (P*D, P*D)
+                self.register_buffer("shift", shift.reshape(count * size).clone())
+                self.register_buffer("block_sum", torch.block_diag(*[torch.ones(size, 1)] * count))  # (P*D, P)
+            else:
+                self.register_buffer("w2", heads.w2.clone())  # (P, D, D)
+                self.register_buffer("shift", shift.unsqueeze(1).clone())  # (P, 1, D)
+            self.register_buffer("weights_t", model.weights.T.contiguous().clone())  # (P, M)
+
+    def _act(self, values: torch.Tensor) -> torch.Tensor:
+        if self.discrete:
+            return torch.argmax(values, dim=-1) + self.start
+        return torch.minimum(torch.maximum(self.offset + self.scale * self.model.activate(values), self.low), self.high)
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        values, sims = self.model(z)
-        if self.discrete:
-            action = torch.argmax(values, dim=-1) + self.start
+        r = (z @ self.w1 + self.b1).reshape(-1, self.count, self.size)  # (B, P, D)
+        r = F.relu(F.layer_norm(r, (self.size,), eps=NORM_EPS))
+        if self.block_diagonal:
+            u = r.reshape(-1, self.count * self.size) @ self.w2 + self.shift  # (B, P*D): h - p per head
+            d2 = (u * u) @ self.block_sum  # (B, P)
         else:
-            action = torch.minimum(torch.maximum(self.offset + self.scale * self.model.activate(values), self.low), self.high)
-        return action, values, sims
+            u = torch.matmul(r.transpose(0, 1), self.w2) + self.shift  # (P, B, D)
+            d2 = (u * u).sum(dim=-1).transpose(0, 1)  # (B, P)
+        sims = torch.log((d2 + 1.0) / (d2 + self.model.eps))
+        values = sims @ self.weights_t
+        return self._act(values), values, sims
+
+    def reference(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The same outputs by PWNet's own computation."""
+        values, sims = self.model(z)
+        return self._act(values), values, sims

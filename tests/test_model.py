@@ -4,6 +4,7 @@ import math
 import warnings
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
@@ -88,3 +89,18 @@ def test_discrete_action_is_argmax_plus_start() -> None:
     action, values, _ = policy(torch.randn(20, 8))
     assert action.dtype == torch.int64
     torch.testing.assert_close(action, values.argmax(dim=1) + 3)
+
+
+@pytest.mark.parametrize("limit", [10_000, 0])
+def test_export_layout_computes_the_same_function(limit: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both layouts of ExportedPolicy (block-diagonal and batched second layers) equal PWNet's computation."""
+    import pwconvert.model as model_module
+
+    monkeypatch.setattr(model_module, "BLOCK_DIAGONAL_LIMIT", limit)
+    net = _net(p=5, latent=8, size=6, activations=("tanh", "sigmoid"))
+    space = ActionSpace("box", 2, low=np.array([-3, 0], np.float32), high=np.array([3, 2], np.float32))
+    policy = ExportedPolicy(net, ActionMap(space, squash="tanh", rescale=True))
+    assert policy.block_diagonal == (limit > 0)
+    z = torch.randn(40, 8)
+    for fast, plain in zip(policy(z), policy.reference(z)):
+        torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)

@@ -62,7 +62,7 @@ def test_an_added_file_fails(bundle_copy: Path) -> None:
 
 def test_altered_weights_in_the_graph_are_caught_even_after_rehashing(bundle_copy: Path) -> None:
     model = onnx.load(str(bundle_copy / "model.onnx"))
-    tensor = next(t for t in model.graph.initializer if t.name.endswith("heads.w2"))
+    tensor = next(t for t in model.graph.initializer if t.name == "pwnet/w2")  # the second layers of the heads
     values = numpy_helper.to_array(tensor).copy()
     values += np.random.default_rng(0).normal(0, 0.1, values.shape).astype(np.float32)
     tensor.CopyFrom(numpy_helper.from_array(values, tensor.name))
