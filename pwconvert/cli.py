@@ -96,7 +96,7 @@ def _wrap_table(result: Any) -> Table:
     worst = max(result.export.max_abs_diff.values())
     table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tolerance)")
     for stage, seconds in result.timings.items():
-        table.add_row(f"time: {stage}", f"{seconds:.2f} s")
+        table.add_row(f"time: {stage} (peak memory so far)", f"{seconds:.2f} s ({result.peak_rss_mb[stage]:.0f} MB)")
     table.add_row("time: all stages", f"{sum(result.timings.values()):.2f} s")
     return table
 

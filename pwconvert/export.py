@@ -35,8 +35,8 @@ def _prefix_internal(model: onnx.ModelProto, prefix: str, keep: set[str]) -> onn
     graph = out.graph
     names = {o for node in graph.node for o in node.output} | {t.name for t in graph.initializer}
     rename = {name: prefix + name for name in names if name not in keep and name}
-    for node in graph.node:
-        node.name = prefix + node.name
+    for index, node in enumerate(graph.node):
+        node.name = prefix + (node.name or f"{node.op_type}_{index}")  # unnamed nodes must not collide
         node.input[:] = [rename.get(x, x) for x in node.input]
         node.output[:] = [rename.get(x, x) for x in node.output]
     for tensor in graph.initializer:
@@ -46,10 +46,10 @@ def _prefix_internal(model: onnx.ModelProto, prefix: str, keep: set[str]) -> onn
     return out
 
 
-def join(encoder: onnx.ModelProto, wrapper: onnx.ModelProto) -> onnx.ModelProto:
-    """obs -> encoder -> z -> wrapper -> (action, action_values, similarities), as one graph."""
+def join(encoder: onnx.ModelProto, wrapper: onnx.ModelProto, outputs: tuple[str, ...] = OUTPUTS) -> onnx.ModelProto:
+    """obs -> encoder -> z -> wrapper -> `outputs` (the bundle's three by default), as one graph."""
     left = _prefix_internal(encoder, "encoder/", {"obs", LATENT})
-    right = _prefix_internal(wrapper, "pwnet/", {LATENT, *OUTPUTS})
+    right = _prefix_internal(wrapper, "pwnet/", {LATENT, *outputs})
     return onnx.compose.merge_models(left, right, io_map=[(LATENT, LATENT)], producer_name="pwconvert", producer_version=__version__)
 
 

@@ -50,8 +50,8 @@ class DataSpec:
     """Collect this many steps instead of whole episodes."""
     seed: int = 0
     """Episode k is reset with seed `seed + k`, whatever the number of parallel environments."""
-    num_envs: int = 8
-    """Environments stepped together; one batched black-box call per step."""
+    num_envs: int = 16
+    """Environments stepped together; one batched black-box call per step (16 reach the env's own speed: benchmarks/)."""
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,8 @@ class TrainingConfig:
     prototype_size: int = 50
     """Width of each projection head's space (the paper's reference code: 50; 16 for CartPole)."""
     epochs: int = 30
-    batch_size: int = 64
+    batch_size: int = 256
+    """The reference code used 32-128; 256 keeps fidelity on both examples and trains 3x faster than 64 (benchmarks/)."""
     lr: float = 0.01
     """Adam learning rate."""
     lr_decay: float = 0.95

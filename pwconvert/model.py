@@ -24,7 +24,7 @@ ACTIVATIONS = {"identity": lambda x: x, "tanh": torch.tanh, "sigmoid": torch.sig
 
 
 class PrototypeHeads(nn.Module):
-    """P projection heads with stacked weights: one einsum per layer instead of a loop over P modules."""
+    """P projection heads with stacked weights: one matmul per layer for all heads, not a loop over P modules."""
 
     def __init__(self, count: int, latent_size: int, size: int) -> None:
         super().__init__()
@@ -43,9 +43,14 @@ class PrototypeHeads(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """Every head on every latent: (B, L) -> (B, P, D)."""
-        h = torch.einsum("bl,pld->bpd", z, self.w1) + self.b1
-        h = F.relu(F.layer_norm(h, (self.size,), eps=NORM_EPS))
-        return torch.einsum("bpd,pde->bpe", h, self.w2) + self.b2
+        return self.project(z).transpose(0, 1)
+
+    def project(self, z: torch.Tensor) -> torch.Tensor:
+        """Every head on every latent, heads first (the layout the batched matmul produces): (B, L) -> (P, B, D)."""
+        count, latent, size = self.w1.shape
+        h = torch.addmm(self.b1.reshape(-1), z, self.w1.transpose(0, 1).reshape(latent, count * size))  # (B, P*D)
+        h = F.relu(F.layer_norm(h.view(-1, count, size), (size,), eps=NORM_EPS))  # (B, P, D)
+        return torch.baddbmm(self.b2.unsqueeze(1), h.transpose(0, 1), self.w2)  # (P, B, D)
 
     def own(self, z: torch.Tensor) -> torch.Tensor:
         """Head p on latent p only (the prototypes): (P, L) -> (P, D)."""
@@ -85,7 +90,12 @@ class PWNet(nn.Module):
 
     def similarities(self, z: torch.Tensor) -> torch.Tensor:
         """(B, L) -> (B, P), each in (0, log(1/eps)]."""
-        d2 = (self.heads(z) - self.prototypes()).pow(2).sum(dim=-1)
+        if self.cached_prototypes is not None:
+            h, p = self.heads.project(z), self.cached_prototypes
+        else:  # training: the prototypes ride along in the same batched pass, and head p's view of prototype p is kept
+            both = self.heads.project(torch.cat([z, self.prototype_latents]))  # (P, B + P, D)
+            h, p = both[:, : len(z)], torch.diagonal(both[:, len(z) :]).T  # (P, B, D), (P, D)
+        d2 = (h - p.unsqueeze(1)).pow(2).sum(dim=-1).T  # (B, P)
         return torch.log((d2 + 1.0) / (d2 + self.eps))
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -100,8 +110,10 @@ class PWNet(nn.Module):
         return torch.stack([ACTIVATIONS[name](values[:, i]) for i, name in enumerate(self.activations)], dim=1)
 
 
-BLOCK_DIAGONAL_LIMIT = 1024
-"""Up to this many head units (P * D) the second layers run as one block-diagonal matmul, beyond as a batched one."""
+BLOCK_DIAGONAL_LIMIT = 128
+"""Up to this many head units (P * D) the second layers run as one block-diagonal matmul (one node fewer, P times
+the multiply-adds), beyond as a batched matmul. Measured (benchmarks/bench_inference.py): block-diagonal is faster
+at P*D = 32 at batch 1 and 1024; at P*D = 200 it ties at batch 1 and is 35% slower at batch 1024."""
 
 
 class ExportedPolicy(nn.Module):

@@ -50,7 +50,7 @@ class Trajectories:
 @dataclass
 class _Slot:
     env: object
-    obs: np.ndarray | None = None
+    obs: np.ndarray | None = None  # as the env returned it; the batch is cast to float32 once
     episode: int = -1
     step: int = 0
     total: float = 0.0
@@ -88,13 +88,15 @@ def run_episodes(
         returns.append(0.0)
         lengths.append(0)
         complete.append(False)
-        obs, _ = slot.env.reset(seed=seeds[-1])
-        slot.obs = np.asarray(obs, dtype=np.float32)
+        slot.obs, _ = slot.env.reset(seed=seeds[-1])
         return True
+
+    def _finish(slot: _Slot) -> None:
+        returns[slot.episode], lengths[slot.episode] = float(slot.total), slot.step
 
     active = [s for s in slots if start(s)]
     while active:
-        batch = np.stack([s.obs for s in active])
+        batch = np.stack([s.obs for s in active]).astype(np.float32, copy=False)
         actions, info = policy(batch)
         rows["obs"].append(batch)
         rows["actions"].append(actions)
@@ -104,21 +106,22 @@ def run_episodes(
             extras.setdefault(key, []).append(value)
         collected += len(active)
         still = []
-        for slot, action in zip(active, actions):
-            obs, reward, terminated, truncated, _ = slot.env.step(action.item() if actions.ndim == 1 else action)
+        # Python ints for Discrete (what gymnasium expects), rows of the array for Box
+        for slot, action in zip(active, actions.tolist() if actions.ndim == 1 else actions):
+            slot.obs, reward, terminated, truncated, _ = slot.env.step(action)
             slot.step += 1
-            slot.total += float(reward)
-            returns[slot.episode], lengths[slot.episode] = slot.total, slot.step
-            ended = terminated or truncated
-            if ended:
+            slot.total += reward
+            if terminated or truncated:
                 complete[slot.episode] = True
+                _finish(slot)
                 if progress is not None and episodes is not None:
                     progress.advance(1)
-            if not ended and (steps is None or collected < steps):
-                slot.obs = np.asarray(obs, dtype=np.float32)
+                if start(slot):
+                    still.append(slot)
+            elif steps is None or collected < steps:
                 still.append(slot)
-            elif start(slot):
-                still.append(slot)
+            else:
+                _finish(slot)  # cut by the step budget
         if progress is not None and steps is not None:
             progress.advance(len(active))
         active = still

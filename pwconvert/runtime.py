@@ -23,14 +23,24 @@ from pwconvert.spaces import ActionSpace, ObservationSpace
 OUTPUTS = ("action", "action_values", "similarities")
 
 
-def make_session(model: bytes | str | Path, threads: int | None = None) -> ort.InferenceSession:
-    """A CPU inference session with full graph optimisation and quiet logging."""
+SESSION_OPTIONS = {"intra_op_num_threads": 1, "inter_op_num_threads": 1, "execution_mode": "sequential", "graph_optimization_level": "all"}
+"""Chosen by measurement (benchmarks/bench_inference.py): for these graphs one thread beats onnxruntime's default
+thread pool at batch 1 and at batch 1024 alike; recorded in every bundle.json and used by `Bundle.load`."""
+
+_LEVELS = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL, "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+           "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
+_MODES = {"sequential": ort.ExecutionMode.ORT_SEQUENTIAL, "parallel": ort.ExecutionMode.ORT_PARALLEL}
+
+
+def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = None) -> ort.InferenceSession:
+    """A CPU inference session with the given settings (SESSION_OPTIONS by default) and quiet logging."""
+    settings = {**SESSION_OPTIONS, **(settings or {})}
     options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.graph_optimization_level = _LEVELS[settings["graph_optimization_level"]]
+    options.execution_mode = _MODES[settings["execution_mode"]]
+    options.intra_op_num_threads = int(settings["intra_op_num_threads"])  # 0: onnxruntime's default pool
+    options.inter_op_num_threads = int(settings["inter_op_num_threads"])
     options.log_severity_level = 3
-    if threads:
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
     source = str(model) if isinstance(model, Path) else model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
@@ -110,7 +120,10 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path, threads: int | None = None, verify: bool = True) -> "Bundle":
-        """Open a bundle; with `verify`, refuse a model.onnx whose sha256 differs from bundle.json's."""
+        """Open a bundle with the session settings it records (`threads` overrides the thread count; 0: all).
+
+        With `verify`, refuse a model.onnx whose sha256 differs from bundle.json's.
+        """
         path = Path(path)
         meta = read_meta(path)
         model_path = path / "model.onnx"
@@ -121,7 +134,10 @@ class Bundle:
                     f"{model_path}: missing or different from the sha256 recorded in bundle.json; the bundle was "
                     "modified or corrupted. Run `pwconvert validate` on it, or re-run `pwconvert wrap`."
                 )
-        return cls(path, meta, make_session(model_path, threads))
+        settings = dict(meta.get("runtime") or {})
+        if threads is not None:
+            settings["intra_op_num_threads"] = threads
+        return cls(path, meta, make_session(model_path, settings))
 
     def _batch(self, obs: Any) -> tuple[np.ndarray, bool]:
         array = np.asarray(obs, dtype=np.float32)

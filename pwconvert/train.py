@@ -117,7 +117,7 @@ def train_pwnet(
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
-    optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
     schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     z = torch.as_tensor(latents, dtype=torch.float32)
     y = torch.as_tensor(targets)
@@ -130,6 +130,7 @@ def train_pwnet(
     with Progress("training", total=config.epochs, enabled=show_progress) as bar:
         for epoch in range(1, config.epochs + 1):
             model.train()
+            epoch_started = time.perf_counter()
             order = torch.randperm(len(z_train), generator=generator)
             total = 0.0
             for batch in order.split(config.batch_size):
@@ -141,7 +142,7 @@ def train_pwnet(
                 total += loss.item() * len(batch)
             schedule.step()
             model.eval()
-            entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train))}
+            entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train)), "seconds": time.perf_counter() - epoch_started}
             status = f"loss {entry['train_loss']:.4f}"
             if len(z_val):
                 entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)

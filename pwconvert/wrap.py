@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import resource
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -45,7 +46,7 @@ from pwconvert.prototypes import (
     select_prototypes,
 )
 from pwconvert.rollout import Trajectories, random_policy, run_episodes
-from pwconvert.runtime import make_session
+from pwconvert.runtime import SESSION_OPTIONS, make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
 from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
@@ -64,13 +65,17 @@ class WrapResult:
     export: ExportCheck
     validation: Report
     timings: dict[str, float] = field(default_factory=dict)
+    """Wall seconds per stage."""
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)
+    """The process's peak resident memory when each stage ended (monotone: a peak so far)."""
 
 
 class _Stages:
-    """Wall time per stage, for the final table."""
+    """Wall time and peak memory per stage, for the final table."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.peak_rss_mb: dict[str, float] = {}
 
     @contextlib.contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -79,6 +84,7 @@ class _Stages:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
+            self.peak_rss_mb[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
 
 
 @dataclass
@@ -183,7 +189,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb)
 
 
 def _check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
@@ -318,6 +324,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "similarity_eps": eps,
             "max_similarity": math.log(1.0 / eps),
         },
+        "runtime": SESSION_OPTIONS,
         "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "seconds": round(run.trained.seconds, 3), "torch": torch.__version__},
         "data": {
             "episodes": int(len(data.episode_seeds)),

@@ -26,7 +26,7 @@ def test_example_manifest_loads_with_defaults() -> None:
     m = load_manifest(EXAMPLE_MANIFEST)
     assert m.name == "cartpole"
     assert m.env.id == "CartPole-v1"
-    assert m.data.episodes == 30 and m.data.steps is None and m.data.num_envs == 8
+    assert m.data.episodes == 30 and m.data.steps is None and m.data.num_envs == 16
     assert [a.name for a in m.actions] == ["push left", "push right"]
     assert [(i, p.name) for i, p in m.prototypes] == [(0, "pole swinging left"), (1, "pole swinging right")]
     assert m.training.prototype_size == 16 and m.training.eps == 1e-5 and m.training.holdout == 0.2

@@ -66,7 +66,7 @@ def test_training_is_deterministic_under_its_seed() -> None:
     z, labels = _clusters()
     a = _fit(z, labels, DISCRETE, seed=4, epochs=2)
     b = _fit(z, labels, DISCRETE, seed=4, epochs=2)
-    assert a.history == b.history
+    assert [{k: v for k, v in e.items() if k != "seconds"} for e in a.history] == [{k: v for k, v in e.items() if k != "seconds"} for e in b.history]
     np.testing.assert_array_equal(a.model.heads.w1.detach().numpy(), b.model.heads.w1.detach().numpy())
 
 

@@ -14,17 +14,12 @@ import numpy as np
 import onnx
 
 from pwconvert.actions import ActionMap
-from pwconvert.agents.onnx_graph import (
-    LinearLayer,
-    extract_encoder,
-    final_linear,
-    linear_layers,
-    producer_of,
-)
+from pwconvert.agents.onnx_graph import LATENT, LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
 from pwconvert.errors import AgentError, EnvironmentSpecError
 from pwconvert.runtime import make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
+HEAD_OUTPUT = "pwconvert_head_output"
 # Split check: head(f_enc(s)) against the agent's own output on real states.
 SPLIT_RTOL = 1e-4
 SPLIT_ATOL = 1e-4
@@ -64,11 +59,23 @@ class BlackBox:
     def output_size(self) -> int:
         return int(self.head.weight.shape[0])
 
+    def _run(self, obs: np.ndarray, outputs: list[str]) -> list[np.ndarray]:
+        """The encoder with the head appended (outputs z and W z + b), in one onnxruntime call."""
+        if self._session is None:
+            graph = onnx.ModelProto()
+            graph.CopyFrom(self.encoder)
+            graph.graph.initializer.extend([
+                onnx.numpy_helper.from_array(self.head.weight, "pwconvert_head_weight"),
+                onnx.numpy_helper.from_array(self.head.bias, "pwconvert_head_bias"),
+            ])
+            graph.graph.node.append(onnx.helper.make_node("Gemm", [LATENT, "pwconvert_head_weight", "pwconvert_head_bias"], [HEAD_OUTPUT], transB=1))
+            graph.graph.output.append(onnx.helper.make_tensor_value_info(HEAD_OUTPUT, onnx.TensorProto.FLOAT, ["batch", self.output_size]))
+            self._session = make_session(graph.SerializeToString())
+        return self._session.run(outputs, {"obs": np.ascontiguousarray(obs, dtype=np.float32)})
+
     def latents(self, obs: np.ndarray) -> np.ndarray:
         """z = f_enc(obs) for a batch, with onnxruntime."""
-        if self._session is None:
-            self._session = make_session(self.encoder.SerializeToString())
-        return self._session.run(None, {"obs": np.ascontiguousarray(obs, dtype=np.float32)})[0]
+        return self._run(obs, [LATENT])[0]
 
     def head_outputs(self, z: np.ndarray) -> np.ndarray:
         """W z + b: the black box's output from its latent."""
@@ -80,14 +87,13 @@ class BlackBox:
 
     def act(self, obs: np.ndarray, actions: ActionMap) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The black box's own env actions for a batch, with its latents and outputs (a rollout Policy)."""
-        z = self.latents(obs)
-        y = self.head_outputs(z)
+        z, y = self._run(obs, [LATENT, HEAD_OUTPUT])
         return actions.black_box_actions(y), {"latents": z, "outputs": y}
 
     def verify_split(self, obs: np.ndarray, where: str) -> float:
         """Check on real states that head(f_enc(s)) equals the agent's output; return the max difference."""
         expected = np.asarray(self.reference(obs), dtype=np.float32)
-        got = self.head_outputs(self.latents(obs))
+        got = self._run(obs, [HEAD_OUTPUT])[0]
         if expected.shape != got.shape:
             raise AgentError(
                 f"{self.path}: the agent outputs shape {tuple(expected.shape)} but its final linear layer "

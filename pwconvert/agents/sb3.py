@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import re
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -260,8 +261,23 @@ class TD3Actor(nn.Module):
 ACTORS = {"actor-critic (PPO/A2C)": ActorCriticActor, "DQN": DQNActor, "SAC": SACActor, "TD3": TD3Actor}
 
 
-def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, vecnormalize: Path | None) -> BlackBox:
-    """Rebuild the zip's actor; `observation` is the environment's space (None: as the model declares)."""
+@dataclass
+class Rebuilt:
+    """A zip's actor rebuilt in torch, with what the BlackBox needs to know about it."""
+
+    actor: nn.Module
+    family: str
+    version: str
+    declared_obs: ObservationSpace
+    declared_act: ActionSpace
+    activation: type[nn.Module]
+    squash_output: bool
+    preprocess: Preprocess
+    cnn: bool
+
+
+def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormalize: Path | None = None) -> Rebuilt:
+    """The zip's actor, taking the environment's observations (None: the observations the model declares)."""
     data, state, version = read_zip(path)
     module_name = _readable(data, "policy_class").get("__module__")
     family = FAMILIES.get(str(module_name))
@@ -272,10 +288,8 @@ def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, 
     if observation is not None:
         check_observation(declared_obs, observation, path, "the environment")
     env_obs = observation or declared_obs
-    transpose = declared_obs.channels_last_of_me(env_obs.shape)
-    image = env_obs.is_image
     stats = load_vecnormalize(vecnormalize, env_obs.shape) if vecnormalize is not None else None
-    pre = Preprocess(stats, transpose, scale_pixels=image and normalize_images)
+    pre = Preprocess(stats, declared_obs.channels_last_of_me(env_obs.shape), scale_pixels=env_obs.is_image and normalize_images)
     try:
         actor = ACTORS[family](state, pre, activation, path)
     except KeyError as exc:
@@ -284,21 +298,28 @@ def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, 
     problems = actor.load_state_dict(used, strict=False)
     if problems.missing_keys:
         raise AgentError(f"{path}: policy.pth lacks {problems.missing_keys[:4]} for a {family} policy (SB3 {version}).")
-    squash = "tanh" if family in ("SAC", "TD3") or squash_output else "identity"
     cnn = any(".cnn.0.weight" in k for k in state)
+    return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn)
+
+
+def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, vecnormalize: Path | None) -> BlackBox:
+    """Rebuild the zip's actor and split it; `observation` is the environment's space (None: as declared)."""
+    built = rebuild(path, observation, vecnormalize)
+    squash = "tanh" if built.family in ("SAC", "TD3") or built.squash_output else "identity"
+    pre = built.preprocess
+    steps = (("VecNormalize", pre.normalize), ("HWC->CHW", pre.transpose), ("/255", pre.scale_pixels), ("flatten", not built.cnn))
     details = {
-        "algorithm": family,
-        "sb3_version": version,
-        "policy": "CnnPolicy (NatureCNN)" if cnn else "MlpPolicy",
-        "activation": activation.__name__,
-        "preprocessing": ", ".join(
-            step for step, on in (("VecNormalize", stats is not None), ("HWC->CHW", transpose), ("/255", pre.scale_pixels), ("flatten", not cnn)) if on
-        ) or "none",
-        "postprocessing": "argmax" if declared_act.discrete else ("tanh, unscale to bounds" if squash == "tanh" else "clip to bounds"),
+        "algorithm": built.family,
+        "sb3_version": built.version,
+        "policy": "CnnPolicy (NatureCNN)" if built.cnn else "MlpPolicy",
+        "activation": built.activation.__name__,
+        "preprocessing": ", ".join(step for step, on in steps if on) or "none",
+        "postprocessing": "argmax" if built.declared_act.discrete else ("tanh, unscale to bounds" if squash == "tanh" else "clip to bounds"),
     }
     if vecnormalize is not None:
         details["vecnormalize_sha256"] = sha256_file(vecnormalize)
+    obs_shape = (observation or built.declared_obs).shape
     return black_box_from_module(
-        actor.eval(), env_obs.shape, "sb3", path, spec.head, squash=squash, rescale=squash == "tanh",
-        observation_space=declared_obs, action_space=declared_act, details=details,
+        built.actor, obs_shape, "sb3", path, spec.head, squash=squash, rescale=squash == "tanh",
+        observation_space=built.declared_obs, action_space=built.declared_act, details=details,
     )

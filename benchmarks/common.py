@@ -1,0 +1,102 @@
+"""Shared helpers for the benchmarks: the machine's description, timing, and the example data."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+def machine() -> dict[str, object]:
+    """What the numbers were measured on."""
+    import onnxruntime
+    import torch
+
+    cpu = "unknown"
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "onnxruntime": onnxruntime.__version__,
+        "platform": platform.platform(),
+    }
+
+
+def per_call(fn: Callable[[], object], min_seconds: float = 1.0, warmup: int = 20) -> float:
+    """Median seconds per call over repeated timed blocks (at least `min_seconds` in all)."""
+    for _ in range(warmup):
+        fn()
+    calls, blocks, started = 1, [], time.perf_counter()
+    while True:  # grow the block until one block takes ~10 ms
+        t = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        if time.perf_counter() - t > 0.01:
+            break
+        calls *= 2
+    while time.perf_counter() - started < min_seconds or len(blocks) < 5:
+        t = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        blocks.append((time.perf_counter() - t) / calls)
+    return float(np.median(blocks))
+
+
+def matmul_gflops(size: int = 1024, seconds: float = 1.0) -> float:
+    """The machine's own float32 matmul throughput with torch (all threads): the roof to compare with."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    return 2 * size**3 / per_call(lambda: a @ b, seconds, warmup=3) / 1e9
+
+
+@dataclass
+class ExampleData:
+    """Latents, imitation targets, splits and prototype latents of an example, as `pwconvert wrap` builds them."""
+
+    manifest: object
+    black_box: object
+    actions: object
+    latents: np.ndarray
+    targets: np.ndarray
+    splits: object
+    prototype_latents: np.ndarray
+    weights: np.ndarray
+
+
+def example_data(name: str, agent: str) -> ExampleData:
+    from pwconvert.agents import load_black_box
+    from pwconvert.envs import make_env, spaces_of
+    from pwconvert.manifest import load_manifest
+    from pwconvert.prototypes import select_prototypes
+    from pwconvert.rollout import run_episodes
+    from pwconvert.train import split_rows
+
+    manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
+    observation, space = spaces_of(make_env(manifest.env), manifest.env)
+    black_box = load_black_box(EXAMPLES / name / agent, manifest.agent, observation)
+    actions = black_box.action_map(space)
+    data = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=manifest.data.seed, episodes=manifest.data.episodes, num_envs=manifest.data.num_envs)
+    splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
+    prototypes = select_prototypes(manifest, data, splits.train, space, observation)
+    weights = np.zeros((space.size, len(prototypes)), np.float32)
+    for j, proto in enumerate(prototypes):
+        weights[proto.action, j] = proto.spec.weight
+    return ExampleData(
+        manifest, black_box, actions, data.extras["latents"], actions.normalized(data.actions), splits,
+        black_box.latents(np.stack([p.state for p in prototypes])), weights,
+    )
