@@ -6,14 +6,14 @@ Latency per call at batch 1 and 1024, with the session settings pwconvert record
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import onnx
 import torch
-from onnx import helper, numpy_helper
-
 from common import EXAMPLES, per_call
+from onnx import helper, numpy_helper
 
 CASES = (("cartpole", "agent.pt"), ("lunarlander", "agent.zip"))
 
@@ -37,6 +37,44 @@ def black_box_graph(black_box) -> onnx.ModelProto:
     return join(black_box.encoder, model, outputs=("action", "action_values"))
 
 
+def fixed_cost_us() -> float:
+    """What onnxruntime costs per call for a graph that does nothing (one Identity on a (1, 4) input)."""
+    from pwconvert.runtime import make_session
+
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "identity",
+                              [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, ["b", 4])], [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["b", 4])])
+    session = make_session(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)]).SerializeToString())
+    x = {"x": np.zeros((1, 4), np.float32)}
+    return 1e6 * per_call(lambda: session.run(None, x))
+
+
+def node_profile(model: Path, obs_shape: tuple[int, ...], runs: int = 3000) -> dict[str, object]:
+    """onnxruntime's own profile of the bundle at batch 1: nodes after graph optimisation, median kernel time each."""
+    import json as _json
+    import tempfile
+
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
+    options.enable_profiling = True
+    options.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
+    session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
+    feed = {"obs": np.zeros((1, *obs_shape), np.float32)}
+    for _ in range(runs):
+        session.run(None, feed)
+    events = _json.loads(Path(session.end_profiling()).read_text())
+    kernels: dict[str, list[float]] = {}
+    for event in events:
+        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+            kernels.setdefault(f"{event['args']['op_name']} {event['name'][: -len('_kernel_time')]}", []).append(event["dur"])
+    return {
+        "nodes_after_optimisation": len(kernels),
+        "median_kernel_us": {name: float(np.median(durations)) for name, durations in kernels.items()},
+        "note": "profiling adds its own timer cost to every node; use it for the shape of the cost, not its size",
+    }
+
+
 def run(bundles: dict[str, Path]) -> dict:
     from pwconvert.agents import load_black_box
     from pwconvert.agents.sb3 import rebuild
@@ -44,7 +82,7 @@ def run(bundles: dict[str, Path]) -> dict:
     from pwconvert.manifest import load_manifest
     from pwconvert.runtime import SESSION_OPTIONS, Bundle, make_session
 
-    results = {"session_options": SESSION_OPTIONS}
+    results = {"session_options": SESSION_OPTIONS, "fixed_cost_us": fixed_cost_us()}
     for name, agent in CASES:
         manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
         bundle = Bundle.load(bundles[name])
@@ -68,5 +106,9 @@ def run(bundles: dict[str, Path]) -> dict:
             row["overhead_vs_black_box_onnx"] = row["bundle_onnx_chosen_us"] / row["black_box_onnx_chosen_us"]
             row["speedup_vs_torch_eager"] = row["black_box_torch_eager_us"] / row["bundle_onnx_chosen_us"]
             entry[f"batch_{batch}"] = row
+        entry["profile_batch_1"] = {"bundle": node_profile(bundles[name] / "model.onnx", bundle.observation_space.shape)}
+        profiled_alone = Path(tempfile.mkdtemp()) / "black_box.onnx"
+        profiled_alone.write_bytes(alone)
+        entry["profile_batch_1"]["black_box"] = node_profile(profiled_alone, bundle.observation_space.shape)
         results[manifest.env.id] = entry
     return results

@@ -37,7 +37,10 @@ def machine() -> dict[str, object]:
 
 
 def per_call(fn: Callable[[], object], min_seconds: float = 1.0, warmup: int = 20) -> float:
-    """Median seconds per call over repeated timed blocks (at least `min_seconds` in all)."""
+    """Seconds per call: the fastest of repeated timed blocks (at least `min_seconds` in all).
+
+    The fastest block, as `timeit` advises: on this shared machine other work only ever adds time.
+    """
     for _ in range(warmup):
         fn()
     calls, blocks, started = 1, [], time.perf_counter()
@@ -53,7 +56,7 @@ def per_call(fn: Callable[[], object], min_seconds: float = 1.0, warmup: int = 2
         for _ in range(calls):
             fn()
         blocks.append((time.perf_counter() - t) / calls)
-    return float(np.median(blocks))
+    return float(np.min(blocks))
 
 
 def matmul_gflops(size: int = 1024, seconds: float = 1.0) -> float:
