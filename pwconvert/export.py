@@ -117,13 +117,12 @@ def check_export(probe: LatentProbe, black_box: BlackBox, policy: ExportedPolicy
     """
     z, got = probe.run(obs)
     reference = black_box.latents(obs)
-    scale = float(np.max(np.abs(reference))) or 1.0
-    if not np.allclose(z, reference, rtol=1e-4, atol=1e-4 * scale):
+    z_scale = float(np.max(np.abs(reference))) or 1.0
+    if not np.allclose(z, reference, rtol=1e-4, atol=1e-4 * z_scale):
         raise ExportError(f"the bundle's encoder does not reproduce the black box's latents (max |difference| {float(np.max(np.abs(z - reference))):.3g}). No bundle was written. Please report this with the agent.")
     expected = torch_outputs(policy, z)
-    weights = policy.model.weights.numpy()
-    scale = None if policy.discrete else policy.scale.numpy()
-    comparison = compare_outputs(got, expected, weights, scale, EXPORT_RTOL, EXPORT_ATOL)
+    action_scale = None if policy.discrete else policy.scale.numpy()
+    comparison = compare_outputs(got, expected, policy.model.weights.numpy(), action_scale, EXPORT_RTOL, EXPORT_ATOL)
     if not comparison.passed:
         raise ExportError(
             f"the ONNX graph does not reproduce the torch wrapper on {len(obs)} held-out states: {'; '.join(comparison.problems)} "
