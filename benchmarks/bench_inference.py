@@ -1,7 +1,7 @@
 """Inference: the bundle's ONNX graph against the black box exported alone to ONNX and against torch eager.
 
-Latency per call at batch 1 and 1024, with the session settings pwconvert records in bundles
-(pwconvert.runtime.SESSION_OPTIONS) and, to justify them, with onnxruntime's default thread pool.
+Latency per call at batch 1 and 1024, with the thread setting `pwconvert wrap` chose and recorded in the bundle,
+and with each alternative (one thread; onnxruntime's default pool), both graphs under the same setting.
 """
 
 from __future__ import annotations
@@ -16,21 +16,52 @@ from common import EXAMPLES, per_call
 from onnx import helper, numpy_helper
 
 CASES = (("cartpole", "agent.pt"), ("lunarlander", "agent.zip"))
+CNN_MANIFEST = """
+pwconvert: 1
+name: carracing-cnn
+agent: {format: sb3}
+env: {id: CarRacing-v3}
+data: {steps: 300, seed: 0, num_envs: 4}
+actions:
+  - {name: steering, activation: tanh, prototypes: [{name: left, weight: -1.0, state: {ideal: [-1, 0, 0]}}, {name: right, weight: 1.0, state: {ideal: [1, 0, 0]}}]}
+  - {name: gas, activation: relu, prototypes: [{name: straight, weight: 1.0, state: {ideal: [0, 1, 0]}}]}
+  - {name: brake, activation: relu, prototypes: [{name: corner, weight: 1.0, state: {ideal: [0, 0, 1]}}]}
+training: {epochs: 2, prototype_size: 50}
+evaluation: {episodes: 0}
+"""
 
 
-def black_box_graph(black_box) -> onnx.ModelProto:
-    """The agent alone as an app would deploy it: encoder, its own head, argmax (discrete examples)."""
+def cnn_case(folder: Path) -> tuple[Path, Path]:
+    """An SB3 PPO CnnPolicy on CarRacing-v3 (untrained: latency does not depend on the weights), wrapped."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    from pwconvert.wrap import wrap
+
+    agent = folder / "carracing_cnn.zip"
+    PPO("CnnPolicy", gym.make("CarRacing-v3"), n_steps=64, batch_size=32, seed=0, verbose=0).save(agent)
+    (folder / "carracing.yaml").write_text(CNN_MANIFEST)
+    return agent, wrap(agent, folder / "carracing.yaml", folder).bundle
+
+
+def black_box_graph(black_box, space) -> onnx.ModelProto:
+    """The agent alone as an app would deploy it: encoder, its own head, then argmax or clipping to the bounds."""
     from pwconvert.export import join
 
+    inits = [numpy_helper.from_array(black_box.head.weight, "W"), numpy_helper.from_array(black_box.head.bias, "b")]
+    nodes = [helper.make_node("Gemm", ["z", "W", "b"], ["action_values"], transB=1)]
+    if space.discrete:
+        nodes.append(helper.make_node("ArgMax", ["action_values"], ["action"], axis=1, keepdims=0))
+        action = helper.make_tensor_value_info("action", onnx.TensorProto.INT64, ["batch"])
+    else:
+        inits += [numpy_helper.from_array(space.low, "low"), numpy_helper.from_array(space.high, "high")]
+        nodes += [helper.make_node("Max", ["action_values", "low"], ["floor"]), helper.make_node("Min", ["floor", "high"], ["action"])]
+        action = helper.make_tensor_value_info("action", onnx.TensorProto.FLOAT, ["batch", space.size])
     head = helper.make_graph(
-        [
-            helper.make_node("Gemm", ["z", "W", "b"], ["action_values"], transB=1),
-            helper.make_node("ArgMax", ["action_values"], ["action"], axis=1, keepdims=0),
-        ],
-        "black_box_head",
+        nodes, "black_box_head",
         [helper.make_tensor_value_info("z", onnx.TensorProto.FLOAT, ["batch", black_box.latent_size])],
-        [helper.make_tensor_value_info("action", onnx.TensorProto.INT64, ["batch"]), helper.make_tensor_value_info("action_values", onnx.TensorProto.FLOAT, ["batch", black_box.output_size])],
-        [numpy_helper.from_array(black_box.head.weight, "W"), numpy_helper.from_array(black_box.head.bias, "b")],
+        [action, helper.make_tensor_value_info("action_values", onnx.TensorProto.FLOAT, ["batch", black_box.output_size])],
+        inits,
     )
     model = helper.make_model(head, opset_imports=[helper.make_opsetid("", 20)])
     model.ir_version = black_box.encoder.ir_version
@@ -75,40 +106,46 @@ def node_profile(model: Path, obs_shape: tuple[int, ...], runs: int = 3000) -> d
     }
 
 
-def run(bundles: dict[str, Path]) -> dict:
+def run(bundles: dict[str, Path], cnn: tuple[Path, Path] | None = None) -> dict:
+    """`bundles` maps each example to its wrapped bundle; `cnn` is (agent, bundle) of a CnnPolicy agent."""
     from pwconvert.agents import load_black_box
     from pwconvert.agents.sb3 import rebuild
     from pwconvert.agents.torch_agents import load_torchscript
-    from pwconvert.manifest import load_manifest
-    from pwconvert.runtime import SESSION_OPTIONS, Bundle, make_session
+    from pwconvert.manifest import AgentSpec
+    from pwconvert.runtime import SESSION_OPTIONS, Bundle, make_session  # noqa: F401 - SESSION_OPTIONS reported
 
     results = {"session_options": SESSION_OPTIONS, "fixed_cost_us": fixed_cost_us()}
-    for name, agent in CASES:
-        manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
-        bundle = Bundle.load(bundles[name])
-        black_box = load_black_box(EXAMPLES / name / agent, manifest.agent, bundle.observation_space)
-        alone = black_box_graph(black_box).SerializeToString()
-        module = load_torchscript(EXAMPLES / name / agent) if agent.endswith(".pt") else rebuild(EXAMPLES / name / agent).actor
+    cases = [(EXAMPLES / name / agent, bundles[name]) for name, agent in CASES] + ([cnn] if cnn else [])
+    for agent_path, bundle_path in cases:
+        bundle = Bundle.load(bundle_path)
+        meta_agent = AgentSpec(head=bundle.meta["source_agent"]["head"])
+        black_box = load_black_box(agent_path, meta_agent, bundle.observation_space)
+        alone = black_box_graph(black_box, bundle.action_space).SerializeToString()
+        module = load_torchscript(agent_path) if agent_path.suffix == ".pt" else rebuild(agent_path, bundle.observation_space).actor
+        discrete = bundle.action_space.discrete
         entry: dict[str, dict] = {}
         for batch in (1, 1024):
             obs = np.random.default_rng(0).normal(size=(batch, *bundle.observation_space.shape)).astype(np.float32)
             feed = {"obs": obs}
             row = {}
-            for label, threads in (("chosen", SESSION_OPTIONS["intra_op_num_threads"]), ("ort_default_threads", 0)):
-                ours = make_session(bundles[name] / "model.onnx", {"intra_op_num_threads": threads})
+            chosen = bundle.meta["runtime"]["intra_op_num_threads"]
+            row["threads_chosen_by_wrap"] = "one" if chosen == 1 else "onnxruntime's pool"
+            for label, threads in (("chosen", chosen), ("one_thread", 1), ("ort_default_threads", 0)):
+                ours = make_session(bundle_path / "model.onnx", {"intra_op_num_threads": threads})
                 theirs = make_session(alone, {"intra_op_num_threads": threads})
                 row[f"bundle_onnx_{label}_us"] = 1e6 * per_call(lambda: ours.run(None, feed))
                 row[f"black_box_onnx_{label}_us"] = 1e6 * per_call(lambda: theirs.run(None, feed))
             row["bundle_runtime_act_us"] = 1e6 * per_call(lambda: bundle.act(obs))
             tensor = torch.from_numpy(obs)
             with torch.no_grad():
-                row["black_box_torch_eager_us"] = 1e6 * per_call(lambda: module(tensor).argmax(dim=-1))
+                row["black_box_torch_eager_us"] = 1e6 * per_call(lambda: module(tensor).argmax(dim=-1) if discrete else module(tensor))
             row["overhead_vs_black_box_onnx"] = row["bundle_onnx_chosen_us"] / row["black_box_onnx_chosen_us"]
             row["speedup_vs_torch_eager"] = row["black_box_torch_eager_us"] / row["bundle_onnx_chosen_us"]
             entry[f"batch_{batch}"] = row
-        entry["profile_batch_1"] = {"bundle": node_profile(bundles[name] / "model.onnx", bundle.observation_space.shape)}
+        entry["profile_batch_1"] = {"bundle": node_profile(bundle_path / "model.onnx", bundle.observation_space.shape)}
         profiled_alone = Path(tempfile.mkdtemp()) / "black_box.onnx"
         profiled_alone.write_bytes(alone)
         entry["profile_batch_1"]["black_box"] = node_profile(profiled_alone, bundle.observation_space.shape)
-        results[manifest.env.id] = entry
+        label = bundle.meta["env"]["id"] + ("" if bundle_path in bundles.values() else f" ({bundle.meta['source_agent']['details'].get('policy', '')}, untrained)")
+        results[label] = entry
     return results

@@ -31,7 +31,7 @@ def main() -> None:
         print("end to end ...", flush=True)
         results["wrap"] = bench_wrap.run(Path(out))
         print("inference ...", flush=True)
-        results["inference"] = bench_inference.run({name: Path(r["bundle"]) for name, r in results["wrap"].items()})
+        results["inference"] = bench_inference.run({name: Path(r["bundle"]) for name, r in results["wrap"].items()}, bench_inference.cnn_case(Path(out)))
     print("collection ...", flush=True)
     results["collection"] = bench_collection.run()
     print("training ...", flush=True)
@@ -83,16 +83,18 @@ def report(r: dict) -> str:
             f"{c['pwconvert_8_envs']:,.0f} | {c['pwconvert_16_envs']:,.0f} | {100 * c['ratio_to_raw_16_envs']:.0f}% |"
         )
     lines += ["", "Steps per second; the best of 5 interleaved rounds for each.", "", "## Inference (microseconds per call, fastest of repeated blocks)", ""]
-    lines += [f"Session settings recorded in every bundle: `{json.dumps(r['inference']['session_options'])}`.", ""]
-    lines += ["| environment | batch | bundle ONNX | black box ONNX | overhead | bundle, ORT default threads | black box, ORT default threads | black box torch eager | `Bundle.act` |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"Default session settings: `{json.dumps(r['inference']['session_options'])}`; `pwconvert wrap` times the bundle at batch 1 "
+              "with one thread and with onnxruntime's pool and records the faster in bundle.json; both graphs are timed under that choice.", ""]
+    lines += ["| environment | batch | threads (wrap's choice) | bundle ONNX | black box ONNX | overhead | bundle, 1 thread | bundle, ORT pool | black box, ORT pool | black box torch eager | `Bundle.act` |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env_id, entry in r["inference"].items():
         if not isinstance(entry, dict) or "batch_1" not in entry:
             continue
         for batch in ("batch_1", "batch_1024"):
             row = entry[batch]
             lines.append(
-                f"| {env_id} | {batch.split('_')[1]} | {row['bundle_onnx_chosen_us']:.1f} | {row['black_box_onnx_chosen_us']:.1f} | {row['overhead_vs_black_box_onnx']:.2f}x | "
-                f"{row['bundle_onnx_ort_default_threads_us']:.1f} | {row['black_box_onnx_ort_default_threads_us']:.1f} | {row['black_box_torch_eager_us']:.1f} | {row['bundle_runtime_act_us']:.1f} |"
+                f"| {env_id} | {batch.split('_')[1]} | {row['threads_chosen_by_wrap']} | {row['bundle_onnx_chosen_us']:.1f} | {row['black_box_onnx_chosen_us']:.1f} | {row['overhead_vs_black_box_onnx']:.2f}x | "
+                f"{row['bundle_onnx_one_thread_us']:.1f} | {row['bundle_onnx_ort_default_threads_us']:.1f} | {row['black_box_onnx_ort_default_threads_us']:.1f} | {row['black_box_torch_eager_us']:.1f} | {row['bundle_runtime_act_us']:.1f} |"
             )
     inference = r["inference"]
     lines += ["", f"onnxruntime's fixed cost per call (a graph of one Identity): {inference['fixed_cost_us']:.1f} us. Nodes after "

@@ -153,10 +153,22 @@ class ExportedPolicy(nn.Module):
                 self.register_buffer("shift", shift.unsqueeze(1).clone())  # (P, 1, D)
             self.register_buffer("weights_t", model.weights.T.contiguous().clone())  # (P, M)
 
-    def _act(self, values: torch.Tensor) -> torch.Tensor:
+    def _act(self, values: torch.Tensor, activated: torch.Tensor | None = None) -> torch.Tensor:
         if self.discrete:
             return torch.argmax(values, dim=-1) + self.start
-        return torch.minimum(torch.maximum(self.offset + self.scale * self.model.activate(values), self.low), self.high)
+        activated = self.model.activate(values) if activated is None else activated
+        return torch.minimum(torch.maximum(self.offset + self.scale * activated, self.low), self.high)
+
+    def _activate_in_graph(self, values: torch.Tensor) -> torch.Tensor:
+        """PWNet.activate with one node per distinct activation (a per-column stack exports as ~10 nodes)."""
+        kinds = self.model.activations
+        if len(set(kinds)) == 1:
+            return ACTIVATIONS[kinds[0]](values)
+        out = values
+        for kind in sorted(set(kinds) - {"identity"}):
+            mask = torch.tensor([k == kind for k in kinds])
+            out = torch.where(mask, ACTIVATIONS[kind](values), out)
+        return out
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         r = (z @ self.w1 + self.b1).reshape(-1, self.count, self.size)  # (B, P, D)
@@ -169,7 +181,7 @@ class ExportedPolicy(nn.Module):
             d2 = (u * u).sum(dim=-1).transpose(0, 1)  # (B, P)
         sims = torch.log((d2 + 1.0) / (d2 + self.model.eps))
         values = sims @ self.weights_t
-        return self._act(values), values, sims
+        return self._act(values, None if self.discrete else self._activate_in_graph(values)), values, sims
 
     def reference(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The same outputs by PWNet's own computation."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,8 +25,8 @@ OUTPUTS = ("action", "action_values", "similarities")
 
 
 SESSION_OPTIONS = {"intra_op_num_threads": 1, "inter_op_num_threads": 1, "execution_mode": "sequential", "graph_optimization_level": "all"}
-"""Chosen by measurement (benchmarks/bench_inference.py): for these graphs one thread beats onnxruntime's default
-thread pool at batch 1 and at batch 1024 alike; recorded in every bundle.json and used by `Bundle.load`."""
+"""The default: one thread beats onnxruntime's thread pool for small (MLP) graphs at batch 1 and 1024 alike
+(benchmarks/RESULTS.md); `tune_session_options` picks per bundle, since convolutions do gain from more threads."""
 
 _LEVELS = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL, "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
            "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
@@ -34,7 +35,7 @@ _MODES = {"sequential": ort.ExecutionMode.ORT_SEQUENTIAL, "parallel": ort.Execut
 
 def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = None) -> ort.InferenceSession:
     """A CPU inference session with the given settings (SESSION_OPTIONS by default) and quiet logging."""
-    settings = {**SESSION_OPTIONS, **(settings or {})}
+    settings = {**SESSION_OPTIONS, **{k: v for k, v in (settings or {}).items() if k in SESSION_OPTIONS}}
     options = ort.SessionOptions()
     options.graph_optimization_level = _LEVELS[settings["graph_optimization_level"]]
     options.execution_mode = _MODES[settings["execution_mode"]]
@@ -43,6 +44,25 @@ def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = No
     options.log_severity_level = 3
     source = str(model) if isinstance(model, Path) else model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.15) -> dict[str, Any]:
+    """SESSION_OPTIONS with the thread count (1, or onnxruntime's pool) that runs this graph fastest at batch 1.
+
+    The measured latencies are returned with the choice, so the bundle records why it was made.
+    """
+    feed = {"obs": np.zeros((1, *obs_shape), np.float32)}
+    measured = {}
+    for threads in (1, 0):
+        session = make_session(model, {"intra_op_num_threads": threads})
+        session.run(None, feed)
+        calls, started = 0, time.perf_counter()
+        while time.perf_counter() - started < seconds:
+            session.run(None, feed)
+            calls += 1
+        measured[threads] = (time.perf_counter() - started) / calls * 1e6
+    best = min(measured, key=measured.get)
+    return {**SESSION_OPTIONS, "intra_op_num_threads": best, "batch_1_latency_us": {"1 thread": measured[1], "all threads": measured[0]}}
 
 
 def sha256_file(path: Path) -> str:

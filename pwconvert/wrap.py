@@ -46,7 +46,7 @@ from pwconvert.prototypes import (
     select_prototypes,
 )
 from pwconvert.rollout import Trajectories, random_policy, run_episodes
-from pwconvert.runtime import SESSION_OPTIONS, make_session
+from pwconvert.runtime import make_session, tune_session_options
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
 from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
@@ -105,6 +105,7 @@ class _Run:
     probe: LatentProbe
     export_check: ExportCheck
     evaluation: dict[str, Any] | None
+    session_options: dict[str, Any]
 
 
 def wrap(
@@ -155,13 +156,14 @@ def wrap(
         model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape))
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[splits.test])
+        session_options = tune_session_options(model.SerializeToString(), observation.shape)
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
         with stage("evaluate"):
             evaluation = _evaluate(model, black_box, manifest, actions, show_progress)
 
-    run = _Run(manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe, export_check, evaluation)
+    run = _Run(manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe, export_check, evaluation, session_options)
     with stage("bundle"):
         meta = _bundle_meta(run)
         contents = BundleContents(
@@ -324,7 +326,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "similarity_eps": eps,
             "max_similarity": math.log(1.0 / eps),
         },
-        "runtime": SESSION_OPTIONS,
+        "runtime": run.session_options,
         "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "seconds": round(run.trained.seconds, 3), "torch": torch.__version__},
         "data": {
             "episodes": int(len(data.episode_seeds)),

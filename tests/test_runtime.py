@@ -64,3 +64,17 @@ def test_a_modified_model_is_refused(bundle_copy: Path) -> None:
 def test_not_a_bundle(tmp_path: Path) -> None:
     with pytest.raises(BundleError, match="not a pwconvert bundle"):
         Bundle.load(tmp_path)
+
+
+def test_wrap_records_the_faster_thread_setting_and_load_uses_it(example_wrap, bundle_copy: Path) -> None:
+    import json
+
+    runtime = json.loads((example_wrap.bundle / "bundle.json").read_text())["runtime"]
+    measured = runtime["batch_1_latency_us"]
+    faster = 1 if measured["1 thread"] <= measured["all threads"] else 0
+    assert runtime["intra_op_num_threads"] == faster and runtime["execution_mode"] == "sequential"
+    meta = json.loads((bundle_copy / "bundle.json").read_text())
+    meta["runtime"]["intra_op_num_threads"] = 2
+    (bundle_copy / "bundle.json").write_text(json.dumps(meta))
+    assert Bundle.load(bundle_copy).session.get_session_options().intra_op_num_threads == 2
+    assert Bundle.load(bundle_copy, threads=1).session.get_session_options().intra_op_num_threads == 1
