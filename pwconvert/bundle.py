@@ -31,6 +31,8 @@ MODEL = "model.onnx"
 WEIGHTS = "weights.safetensors"
 TEST_VECTORS = "test_vectors.npz"
 MODEL_CARD = "README.md"
+REPORT = "report.html"
+SHEET = "sheet.png"
 
 
 def slug(text: str) -> str:
@@ -49,11 +51,11 @@ class BundleContents:
     weights_metadata: dict[str, str]
     test_vectors: dict[str, np.ndarray]
     images: dict[str, Image.Image] = field(default_factory=dict)
-    """Relative path -> image (prototype pictures)."""
+    """Relative path -> image (prototype pictures, the prototype sheet)."""
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     """Relative path -> array saved as .npy (prototype states)."""
-    model_card: Callable[[dict[str, Any]], str] | None = None
-    """Renders README.md from the final bundle.json content."""
+    documents: dict[str, Callable[[dict[str, Any]], str]] = field(default_factory=dict)
+    """Relative path -> renders the text file (model card, report) from the final bundle.json content."""
 
 
 def file_hashes(root: Path) -> dict[str, str]:
@@ -83,8 +85,8 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
             (staging / rel).parent.mkdir(parents=True, exist_ok=True)
             np.save(staging / rel, array, allow_pickle=False)
         meta = dict(contents.meta)
-        if contents.model_card is not None:
-            (staging / MODEL_CARD).write_text(contents.model_card(meta))
+        for rel, render in contents.documents.items():
+            (staging / rel).write_text(render(meta))
         meta["files"] = file_hashes(staging)
         problems = schema_errors(meta, "bundle")
         if problems:

@@ -125,6 +125,61 @@ def validate(
 
 
 @app.command()
+def init(
+    agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
+    env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in.")],
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Write the manifest here instead of printing it.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
+) -> None:
+    """Write a starter manifest: actions named from the environment, one prototype per action (or +/- per dimension)."""
+    from pwconvert.starter import starter_manifest
+
+    text = _run(lambda: starter_manifest(agent, env, trust_checkpoint))
+    if output is None:
+        sys.stdout.write(text)  # verbatim: a console would wrap long lines
+        return
+    output.write_text(text)
+    err.print(f"wrote {output}; edit the names, then run: pwconvert wrap {agent} {output}", highlight=False)
+
+
+@app.command()
+def explain(
+    bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
+    obs: Annotated[Path | None, typer.Argument(help="One observation saved with numpy.save (.npy).")] = None,
+    episode: Annotated[bool, typer.Option("--episode", help="Run one episode in the bundle's environment and write an animated GIF.")] = False,
+    seed: Annotated[int, typer.Option(help="--episode: the episode's reset seed.")] = 0,
+    max_steps: Annotated[int | None, typer.Option(help="--episode: stop after this many steps.")] = None,
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Picture to write (default explanation.png, or episode.gif with --episode).")] = None,
+) -> None:
+    """Why the bundle acts as it does: a table and a picture for one state, or an animated replay of an episode."""
+    from pwconvert.errors import BundleError
+    from pwconvert.explain import explain_state, replay_episode
+
+    if episode == (obs is not None):
+        _fail(BundleError("give either an observation file or --episode (not both, not neither)."))
+    if episode:
+        replay = _run(lambda: replay_episode(bundle, output or Path("episode.gif"), seed=seed, max_steps=max_steps))
+        flagged = f", {100 * replay.unfamiliar_rate:.1f}% of the states unfamiliar" if replay.unfamiliar_rate is not None else ""
+        out.print(f"episode (seed {seed}): {replay.steps} steps, return {replay.episode_return:.2f}{flagged}; wrote {replay.path}", highlight=False)
+        return
+    target = output or Path("explanation.png")
+    why = _run(lambda: explain_state(bundle, obs, target))
+    table = Table(title=f"action: {why.action_name}", show_header=True, header_style="bold")
+    for column in ("prototype", "action", "W'", "similarity", "contribution W'·sim"):
+        table.add_column(column, justify="left" if column in ("prototype", "action") else "right")
+    deciding = {p.index for p in why.deciding}
+    for proto in why.prototypes:
+        mark = " ◀ decided" if proto.index in deciding else ""
+        table.add_row(proto.name + mark, proto.action_name, f"{proto.weight:+g}", f"{why.similarities[proto.index]:.4f}", f"{why.contributions[proto.index]:+.4f}")
+    out.print(table)
+    out.print(f"most similar prototype: {why.most_similar.name} (similarity {why.similarities[why.most_similar.index]:.4f})", highlight=False)
+    if why.unfamiliar is not None:
+        verdict = "UNFAMILIAR: unlike the states the agent was trained on" if why.unfamiliar else "familiar"
+        out.print(f"familiarity {why.familiarity:.3f}: {verdict}", style="bold red" if why.unfamiliar else None, highlight=False)
+    out.print(f"wrote {target}", highlight=False)
+
+
+@app.command()
 def inspect(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str | None, typer.Option(help="Gymnasium id the agent acts in: gives the spaces and checks the split on real states.")] = None,

@@ -1,10 +1,13 @@
 """Compare a bundle's outputs with reference outputs, with tolerances that follow float32 error.
 
-Similarities are compared element-wise (atol + rtol * |sim|). An action value a' = sum_j W'_j sim_j can be
-small while its terms are large (a +1 and a -1 prototype cancel), so its tolerance scales with the terms:
-atol + rtol * sum_j |W'_j sim_j|. A continuous action offset + scale * act(a') inherits scale times that
-(every activation pwconvert offers has slope at most 1). A discrete action is compared only where the best
-action value leads the next by more than twice its tolerance. Numpy only: `validate` runs without torch.
+A similarity gets atol + rtol * |sim|, plus what float32 rounding of the head outputs does to it near its
+prototype: there d^2 = |h - p|^2 is tiny, each component of h - p carries an absolute error of about
+COMPONENT_ERROR * max|p|, and d(sim)/d(d^2) = 1/(d^2 + 1) - 1/(d^2 + eps) amplifies it by up to 1/eps.
+An action value a' = sum_j W'_j sim_j can be small while its terms are large (a +1 and a -1 prototype cancel), so
+its tolerance is the sum of its terms' tolerances, |W'| times each. A continuous action offset + scale * act(a')
+inherits scale times that (every activation pwconvert offers has slope at most 1). A discrete action is compared
+only where the best action value leads the next by more than twice its tolerance. Numpy only: `validate` runs
+without torch.
 """
 
 from __future__ import annotations
@@ -27,20 +30,39 @@ class Comparison:
         return not self.problems
 
 
+COMPONENT_ERROR = 1e-6
+"""Absolute float32 error of one component of h - p, relative to the prototype's largest component."""
+
+
+def similarity_tolerance(sims: np.ndarray, prototypes: np.ndarray, eps: float, rtol: float, atol: float) -> np.ndarray:
+    """Per entry of `sims` (B, P): how far two float32 computations of the same similarity may drift apart."""
+    sims = np.asarray(sims, np.float64)
+    e = np.exp(np.minimum(sims, 50.0))
+    d2 = np.maximum((1.0 - eps * e) / np.maximum(e - 1.0, 1e-300), 0.0)  # invert sim = log((d2 + 1) / (d2 + eps))
+    size = prototypes.shape[1]
+    delta = COMPONENT_ERROR * np.maximum(np.abs(prototypes).max(axis=1), 1.0)  # (P,)
+    d2_error = 2.0 * np.sqrt(d2 * size) * delta + size * delta**2
+    slope = 1.0 / (d2 + eps) - 1.0 / (d2 + 1.0)
+    return atol + rtol * np.abs(sims) + d2_error * slope
+
+
 def compare_outputs(
     got: dict[str, np.ndarray],
     expected: dict[str, np.ndarray],
     weights: np.ndarray,
     scale: np.ndarray | None,
+    prototypes: np.ndarray,
+    eps: float,
     rtol: float,
     atol: float,
 ) -> Comparison:
-    """`weights` is W' (M, P); `scale` the continuous action scale (M,), None for discrete actions."""
+    """`weights` is W' (M, P); `scale` the continuous action scale (M,), None for discrete actions; `prototypes`
+    the cached latent prototypes p (P, D) and `eps` the similarity's epsilon."""
     result = Comparison()
-    sims = expected["similarities"]
+    sim_tolerance = similarity_tolerance(expected["similarities"], prototypes, eps, rtol, atol)
     tolerances = {
-        "similarities": atol + rtol * np.abs(sims),
-        "action_values": atol + rtol * (np.abs(sims) @ np.abs(weights).T),
+        "similarities": sim_tolerance,
+        "action_values": atol + sim_tolerance @ np.abs(weights).T,
     }
     if scale is not None:
         tolerances["action"] = atol + scale * tolerances["action_values"]

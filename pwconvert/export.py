@@ -122,7 +122,8 @@ def check_export(probe: LatentProbe, black_box: BlackBox, policy: ExportedPolicy
         raise ExportError(f"the bundle's encoder does not reproduce the black box's latents (max |difference| {float(np.max(np.abs(z - reference))):.3g}). No bundle was written. Please report this with the agent.")
     expected = torch_outputs(policy, z)
     action_scale = None if policy.discrete else policy.scale.numpy()
-    comparison = compare_outputs(got, expected, policy.model.weights.numpy(), action_scale, EXPORT_RTOL, EXPORT_ATOL)
+    model = policy.model
+    comparison = compare_outputs(got, expected, model.weights.numpy(), action_scale, model.cached_prototypes.numpy(), model.eps, EXPORT_RTOL, EXPORT_ATOL)
     if not comparison.passed:
         raise ExportError(
             f"the ONNX graph does not reproduce the torch wrapper on {len(obs)} held-out states: {'; '.join(comparison.problems)} "

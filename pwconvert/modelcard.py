@@ -12,13 +12,13 @@ from typing import Any
 import yaml
 
 
-def _score(stats: dict[str, Any] | None) -> str:
+def score_text(stats: dict[str, Any] | None) -> str:
     if not stats or stats.get("mean") is None or math.isnan(stats["mean"]):
         return "n/a"
     return f"{stats['mean']:.2f} ± {stats['se']:.2f}"
 
 
-def _fidelity(value: float | None, metric: str) -> str:
+def fidelity_text(value: float | None, metric: str) -> str:
     if value is None:
         return "n/a"
     return f"{100 * value:.2f}%" if metric == "accuracy" else f"{value:.4g}"
@@ -59,12 +59,16 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
         "## Prototypes",
         "",
+        "![prototype sheet: each action's prototypes with their weights](sheet.png)",
+        "",
+        "The same, with fidelity and reward, as one page: [report.html](report.html).",
+        "",
         "| # | action | prototype | W' | how chosen |",
         "|---|---|---|---|---|",
     ]
     for i, proto in enumerate(meta["prototypes"]):
         action = meta["actions"][proto["action"]]["name"]
-        lines.append(f"| {i} | {action} | {proto['name']} | {proto['weight']:+g} | `{_describe_selection(proto)}` |")
+        lines.append(f"| {i} | {action} | {proto['name']} | {proto['weight']:+g} | `{describe_selection(proto)}` |")
     lines.append("")
     for i, proto in enumerate(meta["prototypes"]):
         action = meta["actions"][proto["action"]]["name"]
@@ -74,15 +78,27 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
         "| measure | value |",
         "|---|---|",
-        f"| {metric} vs black box, held-out episodes | {_fidelity(fid.get('test'), metric)} |",
-        f"| {metric} vs black box, training episodes | {_fidelity(fid.get('train'), metric)} |",
+        f"| {metric} vs black box, held-out episodes | {fidelity_text(fid.get('test'), metric)} |",
+        f"| {metric} vs black box, training episodes | {fidelity_text(fid.get('train'), metric)} |",
     ]
     if evaluation.get("pwnet"):
         lines += [
-            f"| reward, this bundle ({evaluation['episodes']} episodes) | {_score(evaluation['pwnet'])} |",
-            f"| reward, black box (same seeds) | {_score(evaluation.get('black_box'))} |",
-            f"| {metric} vs black box on the states this bundle visits | {_fidelity(evaluation.get('fidelity_on_visited'), metric)} |",
+            f"| reward, this bundle ({evaluation['episodes']} episodes) | {score_text(evaluation['pwnet'])} |",
+            f"| reward, black box (same seeds) | {score_text(evaluation.get('black_box'))} |",
+            f"| {metric} vs black box on the states this bundle visits | {fidelity_text(evaluation.get('fidelity_on_visited'), metric)} |",
         ]
+    familiarity = meta.get("familiarity")
+    if familiarity:
+        lines += [
+            "",
+            "## Unfamiliar states",
+            "",
+            f"A state whose mean similarity to the prototypes is below {familiarity['threshold']:.3f} is flagged unfamiliar "
+            f"(calibrated on {familiarity['calibration_states']} held-out states to flag at most {100 * familiarity['target_rate']:.0f}% "
+            "of in-distribution states); `bundle.explain(obs).unfamiliar` and `pwconvert explain` report it.",
+        ]
+        if evaluation.get("unfamiliar_rate") is not None:
+            lines.append(f"In the {evaluation['episodes']} evaluation episodes, {100 * evaluation['unfamiliar_rate']:.1f}% of the visited states were flagged.")
     lines += [
         "",
         "## Use it",
@@ -112,7 +128,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _describe_selection(proto: dict[str, Any]) -> str:
+def describe_selection(proto: dict[str, Any]) -> str:
     selection = proto["selection"]
     text = ", ".join(f"{k}: {v}" for k, v in selection.items())
     if proto.get("dataset_index") is not None:

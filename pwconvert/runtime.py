@@ -111,6 +111,17 @@ class Explanation:
     most_similar: Prototype
     deciding: tuple[Prototype, ...]
     """Discrete: the chosen action's largest contributor. Continuous: one per action dimension, largest |W' * sim|."""
+    action_name: str
+    """Discrete: the chosen action's name; continuous: the action names joined."""
+    familiarity: float
+    """Mean similarity to the prototypes: low where the state is unlike what the black box was trained on."""
+    unfamiliar: bool | None
+    """familiarity below the bundle's calibrated threshold (None for a bundle without a calibration)."""
+
+
+def familiarity_scores(similarities: np.ndarray) -> np.ndarray:
+    """(B, P) similarities -> (B,) familiarity: the mean similarity to the prototypes."""
+    return similarities.mean(axis=-1)
 
 
 class Bundle:
@@ -181,6 +192,19 @@ class Bundle:
             return action
         return int(action[0]) if self.action_space.discrete else action[0]
 
+    @property
+    def familiarity_threshold(self) -> float | None:
+        """Below this familiarity a state is unfamiliar (calibrated by `pwconvert wrap` on held-out states)."""
+        calibration = self.meta.get("familiarity")
+        return float(calibration["threshold"]) if calibration else None
+
+    def unfamiliar(self, obs: Any) -> np.ndarray:
+        """Per state of a batch: is it unfamiliar (far from every prototype and the training data)?"""
+        threshold = self.familiarity_threshold
+        if threshold is None:
+            raise BundleError(f"{self.path}: this bundle has no familiarity calibration; re-wrap it with pwconvert >= 0.1.")
+        return familiarity_scores(self.run(obs)["similarities"]) < threshold
+
     def explain(self, obs: Any) -> Explanation:
         """The decision on one observation, with every prototype's similarity and contribution."""
         batch, single = self._batch(obs)
@@ -200,6 +224,8 @@ class Bundle:
                 for own in (np.flatnonzero(self._proto_action == i) for i in range(self.action_space.size))
             )
             action = out["action"][0]
+        score = float(familiarity_scores(sims))
+        threshold = self.familiarity_threshold
         return Explanation(
             action=action,
             action_values=out["action_values"][0],
@@ -208,4 +234,7 @@ class Bundle:
             prototypes=self.prototypes,
             most_similar=self.prototypes[int(np.argmax(sims))],
             deciding=deciding,
+            action_name=self.action_names[action - self.action_space.start] if self.action_space.discrete else ", ".join(self.action_names),
+            familiarity=score,
+            unfamiliar=None if threshold is None else score < threshold,
         )

@@ -180,10 +180,10 @@ def _test_vectors(ctx: _Context) -> Outcome:
     for j, proto in enumerate(meta["prototypes"]):
         weights[proto["action"], j] = proto["weight"]
     scale = None if ctx.action_space.discrete else np.asarray(meta["action_map"]["scale"], np.float64)
-    result = compare_outputs(ctx.run(v["obs"]), v, weights, scale, VECTOR_RTOL, VECTOR_ATOL)
+    result = compare_outputs(ctx.run(v["obs"]), v, weights, scale, v["prototypes"], meta["model"]["similarity_eps"], VECTOR_RTOL, VECTOR_ATOL)
     worst = max(result.max_abs_diff.values())
     measured = f"{len(v['obs'])} states, max |diff| {worst:.2g} ({100 * result.tolerance_used:.0f}% of tolerance)"
-    return (result.passed, measured + (f"; {'; '.join(result.problems)}" if result.problems else ""), f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|terms|")
+    return (result.passed, measured + (f"; {'; '.join(result.problems)}" if result.problems else ""), f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|x|, float32-aware")
 
 
 def _prototypes(ctx: _Context) -> Outcome:

@@ -23,7 +23,7 @@ import torch
 from pwconvert import BUNDLE_FORMAT_VERSION, __version__
 from pwconvert.actions import ActionMap
 from pwconvert.agents import BlackBox, check_spaces, load_black_box
-from pwconvert.bundle import MODEL, BundleContents, slug, write_bundle
+from pwconvert.bundle import MODEL, MODEL_CARD, REPORT, SHEET, BundleContents, slug, write_bundle
 from pwconvert.envs import can_render, make_env, spaces_of
 from pwconvert.errors import AgentError, ValidationFailed
 from pwconvert.export import (
@@ -38,7 +38,9 @@ from pwconvert.export import (
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.model import ExportedPolicy
 from pwconvert.modelcard import render_model_card
+from pwconvert.pictures import prototype_sheet
 from pwconvert.progress import Progress
+from pwconvert.report import render_report
 from pwconvert.prototypes import (
     Prototype,
     check_manifest,
@@ -46,13 +48,17 @@ from pwconvert.prototypes import (
     select_prototypes,
 )
 from pwconvert.rollout import Trajectories, random_policy, run_episodes
-from pwconvert.runtime import make_session, tune_session_options
+from pwconvert.runtime import familiarity_scores, make_session, tune_session_options
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
 from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
 from pwconvert.validate import Report, validate_bundle
 
 SPLIT_PROBE_STATES = 256
+FAMILIARITY_TARGET = 0.05
+"""Share of in-distribution states that may be flagged unfamiliar."""
+FAMILIARITY_QUANTILE = 0.025
+"""The threshold's quantile on the calibration states: under the target, since new episodes vary more."""
 TEST_VECTOR_STATES = 64
 
 
@@ -106,6 +112,7 @@ class _Run:
     export_check: ExportCheck
     evaluation: dict[str, Any] | None
     session_options: dict[str, Any]
+    familiarity: dict[str, Any]
 
 
 def wrap(
@@ -157,15 +164,28 @@ def wrap(
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[splits.test])
         session_options = tune_session_options(model.SerializeToString(), observation.shape)
+        familiarity = _calibrate_familiarity(probe, data, splits)
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
         with stage("evaluate"):
-            evaluation = _evaluate(model, black_box, manifest, actions, show_progress)
+            evaluation = _evaluate(model, black_box, manifest, actions, familiarity["threshold"], show_progress)
 
-    run = _Run(manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe, export_check, evaluation, session_options)
+    run = _Run(
+        manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe,
+        export_check, evaluation, session_options, familiarity,
+    )
     with stage("bundle"):
         meta = _bundle_meta(run)
+        images = {
+            entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
+            for entry, proto in zip(meta["prototypes"], prototypes)
+        }
+        images[SHEET] = prototype_sheet(
+            f"{manifest.name}: the prototypes behind each action",
+            [a.name for a in manifest.actions],
+            [(proto.action, proto.spec.name, proto.spec.weight, images[entry["image"]]) for entry, proto in zip(meta["prototypes"], prototypes)],
+        )
         contents = BundleContents(
             name=manifest.name,
             meta=meta,
@@ -173,12 +193,9 @@ def wrap(
             weights=_weights(run),
             weights_metadata={"format": f"pwconvert-pwnet-{BUNDLE_FORMAT_VERSION}", "similarity_eps": repr(manifest.training.eps)},
             test_vectors=_test_vectors(run),
-            images={
-                entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
-                for entry, proto in zip(meta["prototypes"], prototypes)
-            },
+            images=images,
             arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
-            model_card=render_model_card,
+            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET)},
         )
         reports: list[Report] = []
 
@@ -216,12 +233,35 @@ def _collect(black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_p
         )
 
 
-def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_progress: bool) -> dict[str, Any]:
-    """Reward of the exported graph and of the black box on the same fresh seeds, and fidelity where the graph goes."""
+def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Splits) -> dict[str, Any]:
+    """The familiarity threshold: a low quantile of the scores of the held-out states the black box visited.
+
+    All held-out episodes (validation and test) calibrate it, at a quantile a little under the target rate so that
+    new in-distribution episodes stay within the target; `wrap`'s evaluation measures that rate on fresh seeds.
+    """
+    rows = np.concatenate([splits.val, splits.test])
+    scores = familiarity_scores(probe.run(data.obs[rows])[1]["similarities"])
+    return {
+        "score": "mean similarity to the prototypes",
+        "threshold": float(np.quantile(scores, FAMILIARITY_QUANTILE)),
+        "target_rate": FAMILIARITY_TARGET,
+        "calibration_quantile": FAMILIARITY_QUANTILE,
+        "calibration_states": int(len(rows)),
+        "calibration_episodes": int(len(np.unique(data.episode[rows]))),
+    }
+
+
+def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, threshold: float, show_progress: bool) -> dict[str, Any]:
+    """Reward of the exported graph and of the black box on the same fresh seeds; fidelity and familiarity where the graph goes."""
     session = make_session(model.SerializeToString())
     spec = manifest.evaluation
+
+    def ours_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        action, sims = session.run(["action", "similarities"], {"obs": obs})
+        return action, {"familiarity": familiarity_scores(sims)}
+
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
-        ours = run_episodes(manifest.env, lambda obs: (session.run(["action"], {"obs": obs})[0], {}), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
+        ours = run_episodes(manifest.env, ours_policy, seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
         theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
     expected, _ = black_box.act(ours.obs, actions)
     return {
@@ -231,6 +271,7 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
         "black_box": theirs.return_stats(),
         "fidelity_on_visited": actions.space.fidelity(ours.actions, expected),
         "visited_states": len(ours),
+        "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)),
     }
 
 
@@ -263,7 +304,10 @@ def _test_vectors(run: _Run) -> dict[str, np.ndarray]:
     picks = test[np.linspace(0, len(test) - 1, min(TEST_VECTOR_STATES, len(test))).astype(int)]
     obs = np.concatenate([run.data.obs[picks], np.stack([p.state for p in run.prototypes])]).astype(np.float32)
     z, _ = run.probe.run(obs)
-    return {"obs": obs, "latents": z, **torch_outputs(run.policy, z), "prototype_rows": np.arange(len(picks), len(obs))}
+    return {
+        "obs": obs, "latents": z, **torch_outputs(run.policy, z), "prototype_rows": np.arange(len(picks), len(obs)),
+        "prototypes": run.trained.model.cached_prototypes.numpy(),  # for the float32-aware tolerance of validate
+    }
 
 
 def _bundle_meta(run: _Run) -> dict[str, Any]:
@@ -308,7 +352,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "split_check_max_abs_diff": run.split_diff,
             "details": black_box.details,
         },
-        "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs},
+        "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs, "observation_labels": list(manifest.env.observation_labels)},
         "observation_space": run.observation.to_json(),
         "action_space": action_space.to_json(),
         "action_map": run.actions.describe(),
@@ -327,6 +371,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "max_similarity": math.log(1.0 / eps),
         },
         "runtime": run.session_options,
+        "familiarity": run.familiarity,
         "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "seconds": round(run.trained.seconds, 3), "torch": torch.__version__},
         "data": {
             "episodes": int(len(data.episode_seeds)),

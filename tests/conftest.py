@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "cartpole"
 EXAMPLE_AGENT = EXAMPLE / "agent.pt"
 EXAMPLE_MANIFEST = EXAMPLE / "manifest.yaml"
+LUNARLANDER = ROOT / "examples" / "lunarlander"
 
 
 def write_manifest(path: Path, **overrides: object) -> Path:
@@ -77,6 +78,14 @@ def example_wrap(tmp_path_factory: pytest.TempPathFactory):
 
     out = tmp_path_factory.mktemp("example")
     return wrap(EXAMPLE_AGENT, EXAMPLE_MANIFEST, out)
+
+
+@pytest.fixture(scope="session")
+def lunarlander_wrap(tmp_path_factory: pytest.TempPathFactory):
+    """The stable-baselines3 LunarLander example wrapped with its own manifest."""
+    from pwconvert.wrap import wrap
+
+    return wrap(LUNARLANDER / "agent.zip", LUNARLANDER / "manifest.yaml", tmp_path_factory.mktemp("lunarlander"))
 
 
 @pytest.fixture

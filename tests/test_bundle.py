@@ -31,9 +31,9 @@ def _contents(example_meta: dict) -> BundleContents:
         weights={"w": np.ones((2, 3), np.float32)},
         weights_metadata={"format": "test"},
         test_vectors={"obs": np.zeros((1, 4), np.float32)},
-        images={p["image"]: Image.new("RGB", (4, 4)) for p in meta["prototypes"]},
+        images={**{p["image"]: Image.new("RGB", (4, 4)) for p in meta["prototypes"]}, "sheet.png": Image.new("RGB", (8, 8))},
         arrays={p["state"]: np.zeros(4, np.float32) for p in meta["prototypes"]},
-        model_card=lambda m: f"# {m['name']}\n",
+        documents={"README.md": lambda m: f"# {m['name']}\n", "report.html": lambda m: "<html></html>"},
     )
 
 
@@ -47,7 +47,8 @@ def test_writes_every_file_with_its_hash(tmp_path: Path, example_meta: dict) -> 
     assert final == tmp_path / "demo.pwnet"
     meta = json.loads((final / "bundle.json").read_text())
     assert meta["files"] == file_hashes(final)
-    assert set(meta["files"]) == {"model.onnx", "weights.safetensors", "test_vectors.npz", "README.md", *(p["image"] for p in meta["prototypes"]), *(p["state"] for p in meta["prototypes"])}
+    assert set(meta["files"]) == {"model.onnx", "weights.safetensors", "test_vectors.npz", "README.md", "report.html", "sheet.png",
+                                  *(p["image"] for p in meta["prototypes"]), *(p["state"] for p in meta["prototypes"])}
     assert meta["files"]["model.onnx"] == sha256_file(final / "model.onnx")
     assert [p.name for p in tmp_path.iterdir()] == ["demo.pwnet"]  # no staging directory left behind
     assert (final.stat().st_mode & 0o777) != 0o700  # not mkdtemp's private mode

@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-from conftest import ROOT
+from conftest import LUNARLANDER
 from pwconvert.validate import validate_bundle
-from pwconvert.wrap import wrap
-
-LUNARLANDER = ROOT / "examples" / "lunarlander"
 
 
-def test_lunarlander_sb3_example(tmp_path: Path) -> None:
+def test_lunarlander_sb3_example(lunarlander_wrap) -> None:
     """The paper: PW-Net 216.94 against the black box's 212.94, accuracy 97.63%."""
-    result = wrap(LUNARLANDER / "agent.zip", LUNARLANDER / "manifest.yaml", tmp_path)
+    result = lunarlander_wrap
     evaluation = result.evaluation
     assert evaluation["episodes"] == 30
     assert evaluation["pwnet"]["mean"] >= 0.95 * evaluation["black_box"]["mean"]

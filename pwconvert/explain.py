@@ -1,0 +1,83 @@
+"""`pwconvert explain`: why a bundle acts as it does on one state, or over a whole episode, as a picture.
+
+Both read the decision off the exported graph through `pwconvert.runtime` (the same numbers an app gets).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pwconvert.errors import BundleError
+from pwconvert.pictures import explanation_picture, max_similarity_of, replay_frame
+from pwconvert.prototypes import observation_view
+from pwconvert.runtime import Bundle, Explanation
+
+
+def load_observation(path: Path, bundle: Bundle) -> np.ndarray:
+    """One observation saved with numpy.save, checked against the bundle's observation shape."""
+    if not path.is_file():
+        raise BundleError(f"{path}: observation file not found. Save one observation with numpy.save(path, obs).")
+    try:
+        obs = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise BundleError(f"{path}: not a .npy array ({exc}). Save the observation with numpy.save.") from None
+    shape = bundle.observation_space.shape
+    if obs.shape == (1, *shape):
+        obs = obs[0]
+    if obs.shape != shape:
+        raise BundleError(f"{path}: has shape {obs.shape}; the bundle takes one observation of shape {shape}.")
+    return obs.astype(np.float32)
+
+
+def explain_state(bundle_path: Path, obs_path: Path, out: Path) -> Explanation:
+    """Explain one saved observation and write the picture to `out` (PNG)."""
+    bundle = Bundle.load(bundle_path)
+    obs = load_observation(obs_path, bundle)
+    why = bundle.explain(obs)
+    labels = bundle.meta["env"].get("observation_labels") or None
+    view = observation_view(obs, f"the state ({obs_path.name})", labels)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    explanation_picture(why, view, max_similarity_of(bundle.meta["model"]["similarity_eps"])).save(out, format="PNG")
+    return why
+
+
+@dataclass
+class Replay:
+    path: Path
+    steps: int
+    episode_return: float
+    unfamiliar_rate: float | None
+
+
+def replay_episode(bundle_path: Path, out: Path, seed: int = 0, max_steps: int | None = None) -> Replay:
+    """Run the bundle for one episode in its environment and write an animated GIF, one frame per step."""
+    from pwconvert.envs import can_render, make_env
+    from pwconvert.manifest import EnvSpec
+
+    bundle = Bundle.load(bundle_path)
+    spec = EnvSpec(bundle.meta["env"]["id"], bundle.meta["env"].get("kwargs") or {})
+    env = make_env(spec, render=True)
+    if not can_render(env):
+        raise BundleError(f"{spec.id} cannot render rgb_array frames, so there is no episode to show.")
+    top = max_similarity_of(bundle.meta["model"]["similarity_eps"])
+    frames, flags, total = [], [], 0.0
+    obs, _ = env.reset(seed=seed)
+    try:
+        while max_steps is None or len(frames) < max_steps:
+            why = bundle.explain(obs)
+            frames.append(replay_frame(env.render(), why, len(frames), top))
+            flags.append(bool(why.unfamiliar))
+            obs, reward, terminated, truncated, _ = env.step(why.action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    fps = int(env.metadata.get("render_fps") or 30)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(out, format="GIF", save_all=True, append_images=frames[1:], duration=max(20, round(1000 / fps)), loop=0, optimize=False)
+    rate = float(np.mean(flags)) if bundle.familiarity_threshold is not None else None
+    return Replay(out, len(frames), total, rate)

@@ -1,0 +1,151 @@
+"""Explanations people can see: the prototype sheet, the report, local explanations, replays, init, familiarity."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from conftest import EXAMPLE_AGENT, LUNARLANDER
+from pwconvert.cli import app
+from pwconvert.manifest import EnvSpec
+from pwconvert.rollout import run_episodes
+from pwconvert.runtime import Bundle
+
+runner = CliRunner()
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"]
+
+
+def test_every_bundle_holds_a_sheet_a_card_and_a_report(example_wrap) -> None:
+    bundle = example_wrap.bundle
+    sheet = Image.open(bundle / "sheet.png")
+    assert sheet.width > 400 and sheet.height > 200
+    card = (bundle / "README.md").read_text()
+    assert "![prototype sheet" in card and "(sheet.png)" in card and "report.html" in card and "Unfamiliar states" in card
+    report = (bundle / "report.html").read_text()
+    meta = Bundle.load(bundle).meta
+    assert report.count('src="data:image/png;base64,') == len(meta["prototypes"]) + 1
+    assert not re.search(r"""(src|href)=["'](https?:|//)""", report)  # self-contained: nothing fetched from a network
+    for proto in meta["prototypes"]:
+        assert proto["name"] in report
+
+
+def _chromium() -> str | None:
+    found = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+    if found is None and os.environ.get("PWCONVERT_REQUIRE_BROWSER"):
+        pytest.fail("chromium is required here (PWCONVERT_REQUIRE_BROWSER is set) but was not found")
+    return found
+
+
+def test_report_renders_in_a_headless_browser(example_wrap, tmp_path: Path) -> None:
+    chromium = _chromium()
+    if chromium is None:
+        pytest.skip("no chromium on this machine (CI installs Debian's; .ci/run sets PWCONVERT_REQUIRE_BROWSER)")
+    page = (example_wrap.bundle / "report.html").as_uri()
+    dom = subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile-dom'}", "--virtual-time-budget=5000", "--dump-dom", page],
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    images = len(Bundle.load(example_wrap.bundle).meta["prototypes"]) + 1
+    assert f'data-images="{images}/{images}"' in dom, dom[:300]  # every image decoded
+    artifacts = Path(os.environ.get("PWCONVERT_TEST_ARTIFACTS", tmp_path))
+    artifacts.mkdir(parents=True, exist_ok=True)
+    shot = artifacts / "report.png"
+    subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile-shot'}", "--window-size=1200,1800", f"--screenshot={shot}", page],
+                   capture_output=True, timeout=60, check=True)
+    picture = np.asarray(Image.open(shot).convert("L"))
+    assert picture.shape == (1800, 1200) and picture.std() > 10  # a rendered page, not a blank one
+
+
+def test_explain_names_the_prototype_at_its_own_state(example_wrap, tmp_path: Path) -> None:
+    bundle = Bundle.load(example_wrap.bundle)
+    for proto in bundle.prototypes:
+        picture = tmp_path / f"{proto.index}.png"
+        result = runner.invoke(app, ["explain", str(example_wrap.bundle), str(proto.state), "-o", str(picture)])
+        assert result.exit_code == 0, result.output
+        text = " ".join(result.output.split())
+        assert f"most similar prototype: {proto.name} (similarity {math.log(1e5):.4f})" in text
+        assert f"action: {proto.action_name}" in text and "decided" in text and "familiar" in text
+        assert Image.open(picture).width >= 720
+
+
+def test_explain_errors_are_one_paragraph(example_wrap, tmp_path: Path) -> None:
+    np.save(tmp_path / "wrong.npy", np.zeros(3, np.float32))
+    result = runner.invoke(app, ["explain", str(example_wrap.bundle), str(tmp_path / "wrong.npy")])
+    assert result.exit_code == 2 and "has shape (3,); the bundle takes one observation of shape (4,)" in result.output
+    assert runner.invoke(app, ["explain", str(example_wrap.bundle)]).exit_code == 2
+
+
+def test_episode_replay_has_one_frame_per_step(lunarlander_wrap, tmp_path: Path) -> None:
+    gif = tmp_path / "episode.gif"
+    result = runner.invoke(app, ["explain", str(lunarlander_wrap.bundle), "--episode", "--seed", "3", "-o", str(gif)])
+    assert result.exit_code == 0, result.output
+    steps = int(re.search(r"(\d+) steps", result.output).group(1))
+    bundle = Bundle.load(lunarlander_wrap.bundle)
+    played = run_episodes(EnvSpec("LunarLander-v3"), lambda obs: (bundle.act(obs), {}), seed=3, episodes=1)
+    assert steps == len(played) and played.episode_complete.all()  # the whole episode, until the lander stopped
+    movie = Image.open(gif)
+    assert movie.n_frames == steps and movie.info["duration"] == 20  # LunarLander renders at 50 fps
+    movie.seek(steps // 2)
+    assert movie.size[0] == 480
+
+
+def test_unfamiliar_states_are_flagged_in_the_runtime(example_wrap) -> None:
+    bundle = Bundle.load(example_wrap.bundle)
+    for proto in bundle.prototypes:
+        assert bundle.explain(np.load(proto.state)).unfamiliar is False
+    far = np.array([4.0, 30.0, -0.4, 40.0], np.float32)  # inside the observation space, nowhere near the data
+    why = bundle.explain(far)
+    assert why.unfamiliar is True and why.familiarity < bundle.familiarity_threshold
+
+
+def test_the_unfamiliar_rate_rises_out_of_distribution(lunarlander_wrap) -> None:
+    """In distribution at most the 5% target; with wind and turbulence (env kwargs) at least 3 times higher."""
+    bundle = Bundle.load(lunarlander_wrap.bundle)
+    target = bundle.meta["familiarity"]["target_rate"]
+    calm = run_episodes(EnvSpec("LunarLander-v3"), lambda obs: (bundle.act(obs), {}), seed=7000, episodes=20)
+    windy = run_episodes(EnvSpec("LunarLander-v3", {"enable_wind": True, "wind_power": 15.0, "turbulence_power": 1.5}),
+                         lambda obs: (bundle.act(obs), {}), seed=8000, episodes=20)
+    calm_rate, windy_rate = float(bundle.unfamiliar(calm.obs).mean()), float(bundle.unfamiliar(windy.obs).mean())
+    assert calm_rate <= target
+    assert windy_rate >= 3 * calm_rate
+    assert lunarlander_wrap.evaluation["unfamiliar_rate"] <= target
+
+
+@pytest.mark.parametrize("example", ["cartpole", "lunarlander"])
+def test_init_writes_a_manifest_that_wraps_unchanged(example: str, tmp_path: Path) -> None:
+    agent, env_id = (EXAMPLE_AGENT, "CartPole-v1") if example == "cartpole" else (LUNARLANDER / "agent.zip", "LunarLander-v3")
+    manifest = tmp_path / "manifest.yaml"
+    made = runner.invoke(app, ["init", str(agent), "--env", env_id, "-o", str(manifest)])
+    assert made.exit_code == 0, made.output
+    text = manifest.read_text()
+    assert "class_mean" in text and ("push left" in text if example == "cartpole" else "fire main engine" in text)
+    from pwconvert.wrap import wrap
+
+    result = wrap(agent, manifest, tmp_path / "out")
+    evaluation = result.evaluation
+    if example == "cartpole":  # the foundation issue's bars
+        assert result.fidelity["test"] >= 0.985 and evaluation["pwnet"]["mean"] >= 0.97 * evaluation["black_box"]["mean"]
+    else:  # the checkpoints issue's bars
+        assert evaluation["fidelity_on_visited"] >= 0.97 and evaluation["pwnet"]["mean"] >= 0.95 * evaluation["black_box"]["mean"]
+    for name in ("sheet.png", "README.md", "report.html"):
+        assert (result.bundle / name).is_file()
+
+
+def test_init_for_continuous_actions(sb3_zoo) -> None:
+    zoo = sb3_zoo("sac")
+    made = runner.invoke(app, ["init", str(zoo.path), "--env", "Pendulum-v1"])
+    assert made.exit_code == 0, made.output
+    import yaml
+
+    manifest = yaml.safe_load(made.output)
+    (action,) = manifest["actions"]
+    assert action["name"] == "torque" and action["activation"] == "tanh"
+    assert [(p["weight"], p["state"]["ideal"]) for p in action["prototypes"]] == [(1.0, [2.0]), (-1.0, [-2.0])]
