@@ -18,7 +18,7 @@ import torch
 from pwconvert import BUNDLE_FORMAT_VERSION, __version__
 from pwconvert.agents import BlackBox
 from pwconvert.agents.onnx_graph import LATENT
-from pwconvert.compare import compare_outputs
+from pwconvert.tolerances import compare_outputs
 from pwconvert.errors import ExportError
 from pwconvert.model import ExportedPolicy
 from pwconvert.runtime import OUTPUTS, make_session
@@ -78,7 +78,7 @@ def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[st
 class ExportCheck:
     max_abs_diff: dict[str, float]
     tolerance_used: float
-    """Largest |onnx - torch| / tolerance over the compared outputs (see pwconvert.compare): below 1 passes."""
+    """Largest |onnx - torch| / tolerance over the compared outputs (see pwconvert.tolerances): below 1 passes."""
     action_mismatches: int
     states: int
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from pwconvert.bundle import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes
-from pwconvert.compare import compare_outputs
+from pwconvert.tolerances import compare_outputs
 from pwconvert.runtime import OUTPUTS, make_session, read_meta
 from pwconvert.schema_validation import schema_errors
 from pwconvert.spaces import ActionSpace
