@@ -102,6 +102,34 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
     return final
 
 
+def refresh(path: Path, meta: dict[str, Any]) -> None:
+    """Replace a bundle's bundle.json with `meta`, re-render its model card and report, and re-hash every file.
+
+    Used to record new metrics (pwconvert evaluate). Each file is written beside its target and renamed over it,
+    so a reader sees the old file or the new one, never half of one.
+    """
+    from pwconvert.modelcard import render_model_card
+    from pwconvert.report import render_report
+
+    meta = dict(meta)
+    meta.pop("files", None)
+    images = {rel: Image.open(path / rel) for rel in [*(p["image"] for p in meta["prototypes"]), SHEET]}
+    for rel, text in ((MODEL_CARD, render_model_card(meta)), (REPORT, render_report(meta, images, SHEET))):
+        _replace(path / rel, text)
+    meta["files"] = file_hashes(path)
+    problems = schema_errors(meta, "bundle")
+    if problems:
+        raise BundleError(f"internal error: the refreshed bundle.json does not match schemas/bundle.schema.json: {'; '.join(problems)}")
+    _replace(path / BUNDLE_JSON, json.dumps(meta, indent=2) + "\n")
+
+
+def _replace(target: Path, text: str) -> None:
+    staging = target.with_name(f".{target.name}.new")
+    staging.write_text(text)
+    os.chmod(staging, target.stat().st_mode & 0o777 if target.exists() else 0o644)
+    os.replace(staging, target)
+
+
 def _normalise_permissions(root: Path) -> None:
     """mkdtemp makes a private directory; a bundle is ordinary output, readable as the umask allows."""
     umask = os.umask(0)

@@ -125,6 +125,43 @@ def validate(
 
 
 @app.command()
+def evaluate(
+    bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
+    agent: Annotated[Path | None, typer.Option(help="The black box: run on the same seeds, and label the states the bundle visits.")] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes of each policy.")] = 30,
+    seed: Annotated[int, typer.Option(min=0, help="Episode k is reset with seed + k (the default is wrap's evaluation seed).")] = 1_000_000,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON (schemas/evaluation.schema.json).")] = False,
+    record: Annotated[bool, typer.Option(help="Store the result in the bundle's metrics (re-hashed).")] = True,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling the --agent file.")] = False,
+    vecnormalize: Annotated[Path | None, typer.Option(help="The --agent's VecNormalize.save() file.")] = None,
+) -> None:
+    """Reward of the bundle's ONNX policy (and, with --agent, of the black box on the same seeds) and fidelity."""
+    import json
+
+    from pwconvert.errors import BundleError
+    from pwconvert.evaluate import evaluate_bundle
+
+    if not bundle.is_dir():
+        _fail(BundleError(f"{bundle}: no such bundle directory. Pass the NAME.pwnet directory that `pwconvert wrap` wrote."))
+    result = _run(lambda: evaluate_bundle(bundle, agent, episodes, seed, trust_checkpoint, vecnormalize, record, show_progress=not as_json and sys.stderr.isatty()))
+    if as_json:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        return
+    table = Table(title=f"pwconvert evaluate {result['bundle']} ({result['episodes']} episodes from seed {result['seed']})")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_row("reward, bundle", f"{result['bundle_reward']['mean']:.2f} ± {result['bundle_reward']['se']:.2f}")
+    if "black_box_reward" in result:
+        table.add_row("reward, black box (same seeds)", f"{result['black_box_reward']['mean']:.2f} ± {result['black_box_reward']['se']:.2f}")
+        fid = result["fidelity"]
+        table.add_row(f"{fid['metric']} vs black box, visited states", f"{100 * fid['value']:.2f}%" if fid["metric"] == "accuracy" else f"{fid['value']:.4g}")
+    if result["unfamiliar_rate"] is not None:
+        table.add_row("states flagged unfamiliar", f"{100 * result['unfamiliar_rate']:.1f}%")
+    table.add_row("states visited", str(result["states"]))
+    out.print(table)
+
+
+@app.command()
 def init(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in.")],

@@ -87,6 +87,12 @@ def render_model_card(meta: dict[str, Any]) -> str:
             f"| reward, black box (same seeds) | {score_text(evaluation.get('black_box'))} |",
             f"| {metric} vs black box on the states this bundle visits | {fidelity_text(evaluation.get('fidelity_on_visited'), metric)} |",
         ]
+    latest = meta["metrics"].get("evaluate")
+    if latest:
+        line = f"Latest `pwconvert evaluate` ({latest['episodes']} episodes from seed {latest['seed']}): reward {score_text(latest['bundle_reward'])}"
+        if latest.get("black_box_reward"):
+            line += f" against the black box's {score_text(latest['black_box_reward'])}; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
+        lines += ["", line + "."]
     familiarity = meta.get("familiarity")
     if familiarity:
         lines += [

@@ -9,6 +9,7 @@ from importlib.resources import files
 from typing import Any
 
 import jsonschema
+from referencing import Registry, Resource
 
 
 @lru_cache(maxsize=None)
@@ -53,8 +54,15 @@ def _describe(error: jsonschema.ValidationError) -> str:
     return f"{where}: {error.message}"
 
 
+@lru_cache(maxsize=None)
+def _registry() -> Registry:
+    """Every shipped schema under its $id, so one schema can $ref another (bundle -> evaluation)."""
+    schemas = [json.loads(p.read_text()) for p in files("pwconvert").joinpath("schemas").iterdir() if p.name.endswith(".schema.json")]
+    return Registry().with_resources((schema["$id"], Resource.from_contents(schema)) for schema in schemas)
+
+
 def schema_errors(instance: Any, schema_name: str, limit: int = 8) -> list[str]:
     """Every schema violation of `instance` (up to `limit`), as actionable sentences, in document order."""
-    validator = jsonschema.Draft202012Validator(load_schema(schema_name))
+    validator = jsonschema.Draft202012Validator(load_schema(schema_name), registry=_registry())
     errors = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.absolute_path])
     return [_describe(e) for e in errors[:limit]]

@@ -1,0 +1,86 @@
+"""`pwconvert evaluate`: reward of a bundle's ONNX policy in its environment, beside the black box's, and fidelity.
+
+The bundle runs through `pwconvert.runtime` (16 environments per onnxruntime call); with an agent, the black box runs
+on the same seeds and labels the states the bundle visits. Everything follows from (bundle, agent, episodes, seed):
+the same arguments give the same numbers. The default seed is the one `wrap` evaluates with (far from the data
+seeds), so a default evaluation reproduces wrap's figures. The result is recorded in the bundle's metrics (re-hashed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pwconvert.bundle import refresh
+from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.progress import Progress
+from pwconvert.rollout import Trajectories, run_episodes
+from pwconvert.runtime import Bundle, familiarity_scores, sha256_file
+
+EVALUATION_FORMAT = 1
+NUM_ENVS = 16
+
+
+def _rewards(data: Trajectories) -> dict[str, Any]:
+    return {**(data.return_stats() or {"mean": float("nan"), "se": float("nan")}), "returns": [float(r) for r in data.episode_returns]}
+
+
+def evaluate_bundle(
+    path: str | Path,
+    agent: str | Path | None = None,
+    episodes: int = 30,
+    seed: int = 1_000_000,
+    trust: bool = False,
+    vecnormalize: str | Path | None = None,
+    record: bool = True,
+    show_progress: bool = False,
+) -> dict[str, Any]:
+    """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate."""
+    path = Path(path)
+    bundle = Bundle.load(path)
+    env = EnvSpec(bundle.meta["env"]["id"], bundle.meta["env"].get("kwargs") or {})
+    threshold = bundle.familiarity_threshold
+
+    def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        out = bundle.run(obs)
+        return out["action"], {"familiarity": familiarity_scores(out["similarities"])}
+
+    with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
+        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar)
+        result: dict[str, Any] = {
+            "pwconvert_evaluation": EVALUATION_FORMAT,
+            "bundle": bundle.meta["name"],
+            "env": env.id,
+            "episodes": episodes,
+            "seed": seed,
+            "states": len(ours),
+            "bundle_reward": _rewards(ours),
+            "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
+        }
+        if agent is not None:
+            result.update(_against_black_box(Path(agent), bundle, env, ours, seed, episodes, trust, vecnormalize, bar))
+    if record:
+        meta = dict(bundle.meta)
+        meta["metrics"] = {**meta["metrics"], "evaluate": result}
+        refresh(path, meta)
+    return result
+
+
+def _against_black_box(agent: Path, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int,
+                       trust: bool, vecnormalize: str | Path | None, bar: Progress) -> dict[str, Any]:
+    from pwconvert.agents import load_black_box
+
+    source = bundle.meta["source_agent"]
+    spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
+    black_box = load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
+    actions = black_box.action_map(bundle.action_space)
+    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar)
+    expected, _ = black_box.act(ours.obs, actions)
+    metric = "accuracy" if bundle.action_space.discrete else "mse"
+    return {
+        "agent": {"file": agent.name, "sha256": sha256_file(agent), "is_source": sha256_file(agent) == source["sha256"]},
+        "black_box_reward": _rewards(theirs),
+        "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, expected), "on": "states the bundle visits"},
+    }
