@@ -162,6 +162,38 @@ def evaluate(
 
 
 @app.command()
+def compare(
+    agent: Annotated[Path, typer.Argument(help="The black box checkpoint.")],
+    manifest: Annotated[Path, typer.Argument(help="The manifest: data, prototypes, W' and training settings for every method.")],
+    methods: Annotated[str, typer.Option(help="Comma-separated: pwnet, pwnet-star, kmeans, viper, random-prototypes.")] = "pwnet,pwnet-star,kmeans,viper,random-prototypes",
+    runs: Annotated[int, typer.Option(min=1, help="Trainings per method, with seeds training.seed + r.")] = 5,
+    episodes: Annotated[int, typer.Option(min=1, help="Evaluation episodes per run (the same for every method).")] = 30,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the full result (per-run numbers) as JSON.")] = None,
+    markdown: Annotated[Path | None, typer.Option(help="Also write the table as Markdown.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
+    vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file.")] = None,
+) -> None:
+    """PW-Net against the paper's baselines (PW-Net*, k-means, VIPER, random prototypes): reward and fidelity."""
+    import json
+
+    from pwconvert.comparison import compare as run_compare
+    from pwconvert.comparison import markdown_table
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    result = _run(lambda: run_compare(agent, manifest, chosen, runs, episodes, trust_checkpoint, vecnormalize, show_progress=sys.stderr.isatty()))
+    table = Table(title=f"{result['env']}: {runs} runs x {episodes} episodes")
+    for column in ("method", "reward (mean ± SE over runs)", "accuracy (%)" if result["metric"] == "accuracy" else "MSE"):
+        table.add_column(column, justify="left" if column == "method" else "right")
+    for line in markdown_table(result).splitlines()[2:]:
+        table.add_row(*[cell.strip() for cell in line.strip("|").split("|")])
+    out.print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+    if markdown is not None:
+        markdown.write_text(markdown_table(result))
+
+
+@app.command()
 def init(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in.")],

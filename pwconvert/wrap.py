@@ -137,11 +137,11 @@ def wrap(
 
     with stage("load"):
         black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize)
-        split_diff = _check_against_env(black_box, manifest, observation, action_space)
+        split_diff = check_against_env(black_box, manifest, observation, action_space)
     actions = black_box.action_map(action_space)
 
     with stage("collect"):
-        data = _collect(black_box, manifest, actions, show_progress)
+        data = collect(black_box, manifest, actions, show_progress)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
 
     with stage("select"):
@@ -211,7 +211,7 @@ def wrap(
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb)
 
 
-def _check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
+def check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
     """The agent must fit the environment, and the split must hold on real (random-policy) states."""
     check_spaces(black_box, observation, action_space, manifest.env.id)
     if black_box.output_size != action_space.size:
@@ -223,7 +223,7 @@ def _check_against_env(black_box: BlackBox, manifest: Manifest, observation: Obs
     return black_box.verify_split(probe.obs, manifest.env.id)
 
 
-def _collect(black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_progress: bool) -> Trajectories:
+def collect(black_box: BlackBox, manifest: Manifest, actions: ActionMap, show_progress: bool) -> Trajectories:
     spec = manifest.data
     total = spec.episodes if spec.episodes is not None else spec.steps
     with Progress("collecting", total=total, enabled=show_progress) as bar:

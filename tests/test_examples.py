@@ -28,3 +28,17 @@ def test_cartpole_example_meets_the_paper(example_wrap) -> None:
     assert evaluation["pwnet"]["mean"] >= 0.97 * evaluation["black_box"]["mean"]
     assert example_wrap.fidelity["test"] >= 0.985
     assert example_wrap.export.tolerance_used < 1.0
+
+
+def test_pendulum_continuous_example(tmp_path) -> None:
+    """SAC with tanh squashing and unscaling: the wrapper learns the action before unscaling, in [-1, 1]."""
+    from conftest import ROOT
+    from pwconvert.wrap import wrap
+
+    folder = ROOT / "examples" / "pendulum"
+    result = wrap(folder / "agent.zip", folder / "manifest.yaml", tmp_path)
+    evaluation = result.evaluation
+    assert result.metric == "mse" and result.fidelity["test"] < 0.05
+    reward, black_box = evaluation["pwnet"], evaluation["black_box"]
+    assert abs(reward["mean"] - black_box["mean"]) <= max(black_box["se"], 0.02 * abs(black_box["mean"]))
+    assert black_box["mean"] >= -200  # a competent black box
