@@ -21,7 +21,7 @@ from pwconvert.errors import ManifestError
 from pwconvert.manifest import load_manifest
 from pwconvert.progress import Progress
 from pwconvert.prototypes import check_manifest
-from pwconvert.rollout import run_episodes
+from pwconvert.rollout import labelled, run_episodes
 from pwconvert.train import split_rows
 
 EVALUATION_SEED = 5_000_000
@@ -70,18 +70,17 @@ def compare(
     seeds = [EVALUATION_SEED + 1000 * r for r in range(runs)]
     rows = []
     with Progress("comparing", total=runs * (len(methods) + 1), enabled=show_progress) as bar:
-        expert = [run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=s, episodes=episodes, num_envs=16) for s in seeds]
+        expert = [run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=s, episodes=episodes, num_envs=16, keep_obs=False) for s in seeds]
         bar.advance(runs)
         rows.append({"method": "black-box", "label": "Black box", "reward": _mean_se([e.return_stats()["mean"] for e in expert]), "fidelity": None, "seconds": None})
         for name in methods:
             label, train = METHODS[name]
             rewards, fidelity, started = [], [], time.perf_counter()
             for r, seed in enumerate(seeds):
-                policy = train(setting, manifest.training.seed + r)
-                visited = run_episodes(manifest.env, policy, seed=seed, episodes=episodes, num_envs=16)
+                policy = labelled(train(setting, manifest.training.seed + r), black_box, actions)
+                visited = run_episodes(manifest.env, policy, seed=seed, episodes=episodes, num_envs=16, keep_obs=False)
                 rewards.append(visited.return_stats()["mean"])
-                reference, _ = black_box.act(visited.obs, actions)
-                fidelity.append(space.fidelity(visited.actions, reference))
+                fidelity.append(space.fidelity(visited.actions, visited.extras["reference"]))
                 bar.advance(1)
             rows.append({"method": name, "label": label, "reward": _mean_se(rewards), "fidelity": _mean_se(fidelity), "seconds": time.perf_counter() - started})
     return {

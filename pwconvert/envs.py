@@ -16,15 +16,30 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 
+WRAPPERS = ("AtariPreprocessing", "FrameStackObservation", "GrayscaleObservation", "ResizeObservation")
+"""gymnasium observation wrappers a manifest may declare (env.wrappers), applied in the order given."""
+PLUGINS = {"ALE": "ale_py"}
+"""Environment namespaces whose ids register when their package is imported."""
+
+
 def make_env(spec: EnvSpec, render: bool = False) -> Any:
-    """`gymnasium.make(id, **kwargs)`, with `render_mode="rgb_array"` when frames are wanted."""
+    """`gymnasium.make(id, **kwargs)` and the declared wrappers, with `render_mode="rgb_array"` when frames are wanted."""
     import gymnasium as gym
 
     kwargs = dict(spec.kwargs)
     if render:
         kwargs["render_mode"] = "rgb_array"
+    namespace = spec.id.split("/")[0] if "/" in spec.id else None
+    if namespace in PLUGINS:
+        try:
+            gym.register_envs(__import__(PLUGINS[namespace]))
+        except ImportError:
+            raise EnvironmentSpecError(f"env.id '{spec.id}' needs the package {PLUGINS[namespace]}: pip install {PLUGINS[namespace].replace('_', '-')}.") from None
     try:
-        return gym.make(spec.id, **kwargs)
+        env = gym.make(spec.id, **kwargs)
+        for name, options in spec.wrappers:
+            env = getattr(gym.wrappers, name)(env, **options)
+        return env
     except gym.error.Error as exc:
         raise EnvironmentSpecError(
             f"env.id '{spec.id}': gymnasium cannot make this environment ({exc}). Check the id "
@@ -32,7 +47,9 @@ def make_env(spec: EnvSpec, render: bool = False) -> Any:
             "for example `pip install 'gymnasium[box2d]'`."
         ) from None
     except TypeError as exc:
-        raise EnvironmentSpecError(f"env.kwargs for '{spec.id}' are not accepted: {exc}. Fix or remove them.") from None
+        raise EnvironmentSpecError(f"env.kwargs or env.wrappers for '{spec.id}' are not accepted: {exc}. Fix or remove them.") from None
+    except (ValueError, gym.error.DependencyNotInstalled) as exc:
+        raise EnvironmentSpecError(f"env.wrappers for '{spec.id}' cannot be applied: {exc}.") from None
     except ImportError as exc:
         raise EnvironmentSpecError(f"env.id '{spec.id}' needs a package that is not installed: {exc}.") from None
 

@@ -16,7 +16,7 @@ import numpy as np
 from pwconvert.bundle import refresh
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.progress import Progress
-from pwconvert.rollout import Trajectories, run_episodes
+from pwconvert.rollout import Trajectories, labelled, run_episodes
 from pwconvert.runtime import Bundle, familiarity_scores, sha256_file
 
 EVALUATION_FORMAT = 1
@@ -40,15 +40,18 @@ def evaluate_bundle(
     """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate."""
     path = Path(path)
     bundle = Bundle.load(path)
-    env = EnvSpec(bundle.meta["env"]["id"], bundle.meta["env"].get("kwargs") or {})
+    env = EnvSpec.from_json(bundle.meta["env"])
     threshold = bundle.familiarity_threshold
 
     def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         out = bundle.run(obs)
         return out["action"], {"familiarity": familiarity_scores(out["similarities"])}
 
+    black_box = _black_box(Path(agent), bundle, trust, vecnormalize) if agent is not None else None
+    if black_box is not None:
+        policy = labelled(policy, black_box, black_box.action_map(bundle.action_space))
     with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
-        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar)
+        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
         result: dict[str, Any] = {
             "pwconvert_evaluation": EVALUATION_FORMAT,
             "bundle": bundle.meta["name"],
@@ -59,8 +62,8 @@ def evaluate_bundle(
             "bundle_reward": _rewards(ours),
             "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
         }
-        if agent is not None:
-            result.update(_against_black_box(Path(agent), bundle, env, ours, seed, episodes, trust, vecnormalize, bar))
+        if black_box is not None:
+            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar))
     if record:
         meta = dict(bundle.meta)
         meta["metrics"] = {**meta["metrics"], "evaluate": result}
@@ -68,19 +71,21 @@ def evaluate_bundle(
     return result
 
 
-def _against_black_box(agent: Path, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int,
-                       trust: bool, vecnormalize: str | Path | None, bar: Progress) -> dict[str, Any]:
+def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Path | None):
     from pwconvert.agents import load_black_box
 
     source = bundle.meta["source_agent"]
     spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
-    black_box = load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
+    return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
+
+
+def _against_black_box(agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress) -> dict[str, Any]:
     actions = black_box.action_map(bundle.action_space)
-    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar)
-    expected, _ = black_box.act(ours.obs, actions)
+    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
     metric = "accuracy" if bundle.action_space.discrete else "mse"
+    digest = sha256_file(agent)
     return {
-        "agent": {"file": agent.name, "sha256": sha256_file(agent), "is_source": sha256_file(agent) == source["sha256"]},
+        "agent": {"file": agent.name, "sha256": digest, "is_source": digest == bundle.meta["source_agent"]["sha256"]},
         "black_box_reward": _rewards(theirs),
-        "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, expected), "on": "states the bundle visits"},
+        "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, ours.extras["reference"]), "on": "states the bundle visits"},
     }

@@ -58,7 +58,7 @@ def replay_episode(bundle_path: Path, out: Path, seed: int = 0, max_steps: int |
     from pwconvert.manifest import EnvSpec
 
     bundle = Bundle.load(bundle_path)
-    spec = EnvSpec(bundle.meta["env"]["id"], bundle.meta["env"].get("kwargs") or {})
+    spec = EnvSpec.from_json(bundle.meta["env"])
     env = make_env(spec, render=True)
     if not can_render(env):
         raise BundleError(f"{spec.id} cannot render rgb_array frames, so there is no episode to show.")

@@ -21,7 +21,7 @@ from pwconvert.agents.onnx_graph import LATENT
 from pwconvert.tolerances import compare_outputs
 from pwconvert.errors import ExportError
 from pwconvert.model import ExportedPolicy
-from pwconvert.runtime import OUTPUTS, make_session
+from pwconvert.runtime import OUTPUTS, input_dtype, make_session
 from pwconvert.torch_onnx import export_module
 
 EXPORT_RTOL = 1e-5
@@ -53,14 +53,29 @@ def join(encoder: onnx.ModelProto, wrapper: onnx.ModelProto, outputs: tuple[str,
     return onnx.compose.merge_models(left, right, io_map=[(LATENT, LATENT)], producer_name="pwconvert", producer_version=__version__)
 
 
-def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[str, Any]) -> onnx.ModelProto:
-    """The bundle's model.onnx, metadata included, passing onnx.checker's full check."""
+def take_uint8(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The graph with a uint8 `obs` input, cast to float in the graph (pixels are fed as the env gives them)."""
+    from pwconvert.agents.onnx_graph import rename_tensor
+
+    rename_tensor(model.graph, "obs", "obs_float")
+    model.graph.node.insert(0, onnx.helper.make_node("Cast", ["obs"], ["obs_float"], to=onnx.TensorProto.FLOAT, name="pwconvert_obs_to_float"))
+    original = model.graph.input[0]
+    dims = [d.dim_param or d.dim_value for d in original.type.tensor_type.shape.dim]
+    del model.graph.input[:]
+    model.graph.input.append(onnx.helper.make_tensor_value_info("obs", onnx.TensorProto.UINT8, dims))
+    return model
+
+
+def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[str, Any], uint8_input: bool = False) -> onnx.ModelProto:
+    """The bundle's model.onnx, metadata included, passing onnx.checker's full check; `uint8_input` for pixels."""
     example = torch.zeros((2, black_box.latent_size), dtype=torch.float32)
     try:
         wrapper = export_module(policy.eval(), example, LATENT, OUTPUTS)
     except RuntimeError as exc:
         raise ExportError(f"exporting the trained wrapper to ONNX failed: {exc}") from None
     model = join(black_box.encoder, wrapper)
+    if uint8_input:
+        model = take_uint8(model)
     model.doc_string = "Prototype-Wrapper Network made by pwconvert: actions explained by similarity to human-chosen prototype states."
     model.graph.name = "pwnet"
     base = {"pwconvert_bundle": str(BUNDLE_FORMAT_VERSION), "pwconvert_version": __version__}
@@ -96,10 +111,11 @@ class LatentProbe:
         probe.CopyFrom(model)
         probe.graph.output.append(onnx.helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, None))
         self._session = make_session(probe.SerializeToString())
+        self._feed = input_dtype(self._session)
 
     def run(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """(z, the three outputs) for a batch of observations."""
-        *outputs, z = self._session.run([*OUTPUTS, LATENT], {"obs": np.ascontiguousarray(obs, dtype=np.float32)})
+        *outputs, z = self._session.run([*OUTPUTS, LATENT], {"obs": np.ascontiguousarray(obs, dtype=self._feed)})
         return z, dict(zip(OUTPUTS, outputs))
 
 

@@ -40,6 +40,26 @@ class EnvSpec:
     """Passed to gymnasium.make."""
     observation_labels: tuple[str, ...] = ()
     """Names of the observation features, for charts of prototype states."""
+    wrappers: tuple[tuple[str, dict[str, Any]], ...] = ()
+    """gymnasium observation wrappers applied after make, in order: (name, keyword arguments)."""
+
+    def to_json(self) -> dict[str, Any]:
+        """As recorded in bundle.json: what an app must reproduce to feed the bundle."""
+        return {
+            "id": self.id,
+            "kwargs": self.kwargs,
+            "observation_labels": list(self.observation_labels),
+            "wrappers": [{"name": name, "kwargs": options} for name, options in self.wrappers],
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "EnvSpec":
+        return cls(
+            id=data["id"],
+            kwargs=dict(data.get("kwargs") or {}),
+            observation_labels=tuple(data.get("observation_labels") or ()),
+            wrappers=tuple((w["name"], dict(w.get("kwargs") or {})) for w in data.get("wrappers") or ()),
+        )
 
 
 @dataclass(frozen=True)
@@ -168,11 +188,7 @@ def parse_manifest(raw: Any, path: Path) -> Manifest:
     if problems:
         raise ManifestError(f"{path}: the manifest does not match schemas/manifest.schema.json: " + "; ".join(problems) + ".")
     base = path.parent
-    env = EnvSpec(
-        id=raw["env"]["id"],
-        kwargs=dict(raw["env"].get("kwargs") or {}),
-        observation_labels=tuple(raw["env"].get("observation_labels") or ()),
-    )
+    env = EnvSpec.from_json(raw["env"])
     data_raw = raw.get("data") or {}
     steps = data_raw.get("steps")
     data = DataSpec(

@@ -3,12 +3,20 @@
 Episode k is always reset with seed `seed + k`, whichever of the parallel environments runs it, so a dataset
 is the same whatever `num_envs` is, and any recorded state can be reproduced later by replaying its episode's
 recorded actions (that is how prototype frames are rendered without keeping every frame in memory).
+
+Observations are kept in the environment's own dtype (uint8 pixels stay uint8). Large ones (pixels) go to a
+memory-mapped file instead of memory, and a scoring run can skip them altogether (`keep_obs=False`), labelling the
+states it visits as it goes (`labelled`).
 """
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -21,11 +29,66 @@ Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
 """obs batch (B, *obs_shape) -> (env actions (B, ...), per-row extras such as latents)."""
 
 
+ON_DISK_ELEMENTS = 4096
+"""Observations with at least this many elements (pixels) are stored in a memory-mapped file."""
+
+
+class Rows:
+    """Read-only rows of an (N, ...) array kept on disk, in the order given: `rows[i]`, `rows[index_array]`.
+
+    Indexing returns an in-memory copy of just the rows asked for; the file goes when the object does.
+    """
+
+    def __init__(self, path: Path, dtype: np.dtype, shape: tuple[int, ...], order: np.ndarray, folder: Path) -> None:
+        self._array = np.memmap(path, dtype=dtype, mode="r", shape=shape)
+        self._order = order
+        self.dtype, self.shape, self.ndim = self._array.dtype, (len(order), *shape[1:]), len(shape)
+        weakref.finalize(self, shutil.rmtree, folder, True)
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def __getitem__(self, index):
+        return np.array(self._array[self._order[index]])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """All rows in memory (np.asarray(rows)): for small data sets and tests, not for a whole pixel dataset."""
+        return self[:] if dtype is None else self[:].astype(dtype)
+
+
+class _ObsStore:
+    """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
+
+    def __init__(self) -> None:
+        self.batches: list[np.ndarray] = []
+        self.folder: Path | None = None
+        self.file = None
+        self.count, self.sample = 0, None
+
+    def append(self, batch: np.ndarray) -> None:
+        if self.sample is None:
+            self.sample = batch[0]
+            if batch[0].size >= ON_DISK_ELEMENTS:
+                self.folder = Path(tempfile.mkdtemp(prefix="pwconvert-obs-"))
+                self.file = open(self.folder / "obs.bin", "wb")
+        if self.file is not None:
+            self.file.write(np.ascontiguousarray(batch).tobytes())
+        else:
+            self.batches.append(batch)
+        self.count += len(batch)
+
+    def finish(self, order: np.ndarray) -> np.ndarray | Rows:
+        if self.file is None:
+            return np.concatenate(self.batches)[order]
+        self.file.close()
+        return Rows(self.folder / "obs.bin", self.sample.dtype, (self.count, *self.sample.shape), order, self.folder)
+
+
 @dataclass
 class Trajectories:
     """Rows are states, ordered by (episode, step); `obs[i]` is the state in which `actions[i]` was taken."""
 
-    obs: np.ndarray  # (N, *obs_shape) float32
+    obs: np.ndarray | Rows | None  # (N, *obs_shape) in the env's dtype; None when not kept
     actions: np.ndarray  # (N,) int64 or (N, M) float32
     episode: np.ndarray  # (N,) int32, index into the per-episode arrays
     step: np.ndarray  # (N,) int32
@@ -36,7 +99,7 @@ class Trajectories:
     episode_complete: np.ndarray  # (E,) bool: ended by the env, not cut by a step budget
 
     def __len__(self) -> int:
-        return len(self.obs)
+        return len(self.actions)
 
     def return_stats(self) -> dict[str, float] | None:
         """Mean and standard error of the return over complete episodes (None if none completed)."""
@@ -47,10 +110,21 @@ class Trajectories:
         return {"mean": float(np.mean(returns)), "se": se}
 
 
+def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
+    """`policy`, with the black box's own action on every state it meets kept as extras['reference']."""
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        chosen, extras = policy(obs)
+        reference, _ = black_box.act(obs, actions)
+        return chosen, {**extras, "reference": reference}
+
+    return act
+
+
 @dataclass
 class _Slot:
     env: object
-    obs: np.ndarray | None = None  # as the env returned it; the batch is cast to float32 once
+    obs: np.ndarray | None = None  # as the env returned it
     episode: int = -1
     step: int = 0
     total: float = 0.0
@@ -64,13 +138,15 @@ def run_episodes(
     steps: int | None = None,
     num_envs: int = 8,
     progress: Progress | None = None,
+    keep_obs: bool = True,
 ) -> Trajectories:
     """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call."""
     if (episodes is None) == (steps is None):
         raise ValueError("give exactly one of episodes and steps")
     width = min(num_envs, episodes) if episodes is not None else num_envs
     slots = [_Slot(make_env(spec)) for _ in range(width)]
-    rows: dict[str, list[np.ndarray]] = {"obs": [], "actions": [], "episode": [], "step": []}
+    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": []}
+    store = _ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
     seeds: list[int] = []
     returns: list[float] = []
@@ -96,9 +172,10 @@ def run_episodes(
 
     active = [s for s in slots if start(s)]
     while active:
-        batch = np.stack([s.obs for s in active]).astype(np.float32, copy=False)
-        actions, info = policy(batch)
-        rows["obs"].append(batch)
+        raw = np.stack([s.obs for s in active])  # the env's dtype: each policy casts to what its model takes
+        actions, info = policy(raw)
+        if store is not None:
+            store.append(raw)
         rows["actions"].append(actions)
         rows["episode"].append(np.array([s.episode for s in active], np.int32))
         rows["step"].append(np.array([s.step for s in active], np.int32))
@@ -131,7 +208,7 @@ def run_episodes(
     step = np.concatenate(rows["step"])
     order = np.lexsort((step, episode))
     return Trajectories(
-        obs=np.concatenate(rows["obs"])[order],
+        obs=store.finish(order) if store is not None else None,
         actions=np.concatenate(rows["actions"])[order],
         episode=episode[order],
         step=step[order],

@@ -51,10 +51,10 @@ def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: floa
 
     The measured latencies are returned with the choice, so the bundle records why it was made.
     """
-    feed = {"obs": np.zeros((1, *obs_shape), np.float32)}
     measured = {}
     for threads in (1, 0):
         session = make_session(model, {"intra_op_num_threads": threads})
+        feed = {"obs": np.zeros((1, *obs_shape), input_dtype(session))}
         session.run(None, feed)
         calls, started = 0, time.perf_counter()
         while time.perf_counter() - started < seconds:
@@ -63,6 +63,11 @@ def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: floa
         measured[threads] = (time.perf_counter() - started) / calls * 1e6
     best = min(measured, key=measured.get)
     return {**SESSION_OPTIONS, "intra_op_num_threads": best, "batch_1_latency_us": {"1 thread": measured[1], "all threads": measured[0]}}
+
+
+def input_dtype(session: ort.InferenceSession) -> np.dtype:
+    """What the graph's `obs` input takes: uint8 for pixel bundles, float32 otherwise."""
+    return np.dtype(np.uint8) if session.get_inputs()[0].type == "tensor(uint8)" else np.dtype(np.float32)
 
 
 def sha256_file(path: Path) -> str:
@@ -147,6 +152,7 @@ class Bundle:
             for i, p in enumerate(meta["prototypes"])
         )
         self._proto_action = np.array([p.action for p in self.prototypes])
+        self.input_dtype = input_dtype(session)
         self._proto_weight = np.array([p.weight for p in self.prototypes], dtype=np.float32)
 
     @classmethod
@@ -171,7 +177,7 @@ class Bundle:
         return cls(path, meta, make_session(model_path, settings))
 
     def _batch(self, obs: Any) -> tuple[np.ndarray, bool]:
-        array = np.asarray(obs, dtype=np.float32)
+        array = np.asarray(obs, dtype=self.input_dtype)
         shape = self.observation_space.shape
         if array.shape == shape:
             return array[None], True

@@ -17,7 +17,7 @@ import numpy as np
 
 from pwconvert.bundle import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes
 from pwconvert.tolerances import compare_outputs
-from pwconvert.runtime import OUTPUTS, make_session, read_meta
+from pwconvert.runtime import OUTPUTS, input_dtype, make_session, read_meta
 from pwconvert.schema_validation import schema_errors
 from pwconvert.spaces import ActionSpace
 
@@ -102,7 +102,7 @@ class _Context:
         return ActionSpace.from_json(self.meta["action_space"])
 
     def run(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        return dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {"obs": obs.astype(np.float32)})))
+        return dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {"obs": obs.astype(input_dtype(self.session))})))
 
 
 def _schema(ctx: _Context) -> Outcome:
@@ -152,8 +152,10 @@ def _interface(ctx: _Context) -> Outcome:
     obs_shape = tuple(meta["observation_space"]["shape"])
     inputs = ctx.session.get_inputs()
     problems = []
-    if [i.name for i in inputs] != ["obs"] or inputs[0].type != "tensor(float)" or tuple(inputs[0].shape[1:]) != obs_shape:
-        problems.append(f"input is {[(i.name, i.type, i.shape) for i in inputs]}, expected obs float [batch, {', '.join(map(str, obs_shape))}]")
+    dtype = meta["model"]["input"]["dtype"]
+    wanted = "tensor(uint8)" if dtype == "uint8" else "tensor(float)"
+    if [i.name for i in inputs] != ["obs"] or inputs[0].type != wanted or tuple(inputs[0].shape[1:]) != obs_shape:
+        problems.append(f"input is {[(i.name, i.type, i.shape) for i in inputs]}, expected obs {dtype} [batch, {', '.join(map(str, obs_shape))}]")
     names = [o.name for o in ctx.session.get_outputs()]
     if names != list(OUTPUTS):
         problems.append(f"outputs are {names}, expected {list(OUTPUTS)}")
@@ -214,10 +216,12 @@ def _weights(ctx: _Context) -> Outcome:
 
 
 def _action_space(ctx: _Context) -> Outcome:
-    obs = ctx.vectors["obs"]
+    obs = ctx.vectors["obs"].astype(np.float64)
     rng = np.random.default_rng(0)
     scale = np.maximum(np.abs(obs).max(axis=0), 1.0)
-    probes = np.concatenate([obs, obs + rng.normal(0.0, 0.5, obs.shape) * scale]).astype(np.float32)
+    probes = np.concatenate([obs, obs + rng.normal(0.0, 0.5, obs.shape) * scale])
+    if ctx.vectors["obs"].dtype == np.uint8:
+        probes = np.clip(np.round(probes), 0, 255)
     actions = ctx.run(probes)["action"]
     inside = ctx.action_space.contains(actions)
     return (bool(inside.all()), f"{int(inside.sum())}/{len(inside)} actions (test and perturbed states) inside the action space")
@@ -235,16 +239,16 @@ def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed
     from pwconvert.agents import load_black_box
     from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import AgentSpec, EnvSpec
-    from pwconvert.rollout import run_episodes
+    from pwconvert.rollout import labelled, run_episodes
 
     meta = ctx.meta
-    spec = EnvSpec(meta["env"]["id"], meta["env"].get("kwargs") or {})
+    spec = EnvSpec.from_json(meta["env"])
     observation, space = spaces_of(make_env(spec), spec)
     source = meta["source_agent"]
     agent_spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
     black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize)
-    visited = run_episodes(spec, lambda obs: (ctx.run(obs)["action"], {}), seed=seed, episodes=episodes)
-    expected, _ = black_box.act(visited.obs, black_box.action_map(space))
+    visited = run_episodes(spec, labelled(lambda obs: (ctx.run(obs)["action"], {}), black_box, black_box.action_map(space)), seed=seed, episodes=episodes, keep_obs=False)
+    expected = visited.extras["reference"]
     recorded = meta["metrics"]["fidelity"]["test"]
     score = space.fidelity(visited.actions, expected)
     if space.discrete:

@@ -47,14 +47,18 @@ from pwconvert.prototypes import (
     prototype_image,
     select_prototypes,
 )
-from pwconvert.rollout import Trajectories, random_policy, run_episodes
-from pwconvert.runtime import familiarity_scores, make_session, tune_session_options
+from pwconvert.rollout import Trajectories, labelled, random_policy, run_episodes
+from pwconvert.runtime import familiarity_scores, input_dtype, make_session, tune_session_options
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
 from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
 from pwconvert.validate import Report, validate_bundle
 
 SPLIT_PROBE_STATES = 256
+CHECK_STATES = 3000
+"""Held-out states the exported graph is compared with torch on (evenly spread over the held-out episodes)."""
+CALIBRATION_STATES = 5000
+"""Held-out states the familiarity threshold is calibrated on."""
 FAMILIARITY_TARGET = 0.05
 """Share of in-distribution states that may be flagged unfamiliar."""
 FAMILIARITY_QUANTILE = 0.025
@@ -160,9 +164,9 @@ def wrap(
     policy = ExportedPolicy(trained.model, actions).eval()
 
     with stage("export"):
-        model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape))
+        model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape), uint8_input=observation.dtype == "uint8")
         probe = LatentProbe(model)
-        export_check = check_export(probe, black_box, policy, data.obs[splits.test])
+        export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
         session_options = tune_session_options(model.SerializeToString(), observation.shape)
         familiarity = _calibrate_familiarity(probe, data, splits)
 
@@ -211,6 +215,11 @@ def wrap(
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb)
 
 
+def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
+    """At most `limit` of `rows`, evenly spread (pixel states are costly to push through the graph by thousands)."""
+    return rows if len(rows) <= limit else rows[np.linspace(0, len(rows) - 1, limit).astype(int)]
+
+
 def check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
     """The agent must fit the environment, and the split must hold on real (random-policy) states."""
     check_spaces(black_box, observation, action_space, manifest.env.id)
@@ -239,7 +248,7 @@ def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Split
     All held-out episodes (validation and test) calibrate it, at a quantile a little under the target rate so that
     new in-distribution episodes stay within the target; `wrap`'s evaluation measures that rate on fresh seeds.
     """
-    rows = np.concatenate([splits.val, splits.test])
+    rows = _spread(np.concatenate([splits.val, splits.test]), CALIBRATION_STATES)
     scores = familiarity_scores(probe.run(data.obs[rows])[1]["similarities"])
     return {
         "score": "mean similarity to the prototypes",
@@ -254,22 +263,24 @@ def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Split
 def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, threshold: float, show_progress: bool) -> dict[str, Any]:
     """Reward of the exported graph and of the black box on the same fresh seeds; fidelity and familiarity where the graph goes."""
     session = make_session(model.SerializeToString())
+    feed = input_dtype(session)
     spec = manifest.evaluation
 
     def ours_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        action, sims = session.run(["action", "similarities"], {"obs": obs})
+        action, sims = session.run(["action", "similarities"], {"obs": obs.astype(feed, copy=False)})
         return action, {"familiarity": familiarity_scores(sims)}
 
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
-        ours = run_episodes(manifest.env, ours_policy, seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
-        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes, num_envs=manifest.data.num_envs, progress=bar)
-    expected, _ = black_box.act(ours.obs, actions)
+        ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,
+                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes,
+                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
         "pwnet": ours.return_stats(),
         "black_box": theirs.return_stats(),
-        "fidelity_on_visited": actions.space.fidelity(ours.actions, expected),
+        "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
         "visited_states": len(ours),
         "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)),
     }
@@ -302,7 +313,7 @@ def _test_vectors(run: _Run) -> dict[str, np.ndarray]:
     """Held-out states and the prototype states, with the torch wrapper's outputs on them."""
     test = run.splits.test
     picks = test[np.linspace(0, len(test) - 1, min(TEST_VECTOR_STATES, len(test))).astype(int)]
-    obs = np.concatenate([run.data.obs[picks], np.stack([p.state for p in run.prototypes])]).astype(np.float32)
+    obs = np.concatenate([run.data.obs[picks], np.stack([p.state for p in run.prototypes]).astype(run.data.obs.dtype)])
     z, _ = run.probe.run(obs)
     return {
         "obs": obs, "latents": z, **torch_outputs(run.policy, z), "prototype_rows": np.arange(len(picks), len(obs)),
@@ -352,7 +363,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "split_check_max_abs_diff": run.split_diff,
             "details": black_box.details,
         },
-        "env": {"id": manifest.env.id, "kwargs": manifest.env.kwargs, "observation_labels": list(manifest.env.observation_labels)},
+        "env": manifest.env.to_json(),
         "observation_space": run.observation.to_json(),
         "action_space": action_space.to_json(),
         "action_map": run.actions.describe(),
@@ -361,7 +372,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         "model": {
             "file": MODEL,
             "opset": OPSET,
-            "input": {"name": "obs", "dtype": "float32", "shape": ["batch", *run.observation.shape]},
+            "input": {"name": "obs", "dtype": "uint8" if run.observation.dtype == "uint8" else "float32", "shape": ["batch", *run.observation.shape]},
             "outputs": {
                 "action": {"dtype": "int64" if action_space.discrete else "float32", "shape": ["batch"] if action_space.discrete else ["batch", action_space.size]},
                 "action_values": {"dtype": "float32", "shape": ["batch", action_space.size]},

@@ -34,7 +34,10 @@ SPECS = {
     "dqn-cnn": ("DQN", "CnnPolicy", "PWConvertDots-v0", {"learning_starts": 20, "buffer_size": 200}, 60),
     "sac-cnn": ("SAC", "CnnPolicy", "PWConvertDotsContinuous-v0", {"learning_starts": 20, "buffer_size": 200}, 40),
     "td3-cnn": ("TD3", "CnnPolicy", "PWConvertDotsContinuous-v0", {"learning_starts": 20, "buffer_size": 200}, 40),
+    "ppo-stacked": ("PPO", "CnnPolicy", "PWConvertDots-v0", {"n_steps": 32, "batch_size": 16, "n_epochs": 1}, 32),
 }
+WRAPPERS = {"ppo-stacked": (("GrayscaleObservation", {}), ("FrameStackObservation", {"stack_size": 4}))}
+"""Agents trained on a wrapped env: the manifest declares the same wrappers (env.wrappers)."""
 
 
 def train(name: str, folder: Path) -> Zoo:
@@ -46,7 +49,11 @@ def train(name: str, folder: Path) -> Zoo:
     options = dict(options)
     if "policy_kwargs" in options and isinstance(options["policy_kwargs"].get("activation_fn"), str):
         options["policy_kwargs"] = {**options["policy_kwargs"], "activation_fn": getattr(torch.nn, options["policy_kwargs"]["activation_fn"])}
-    model = getattr(sb3, algorithm)(policy, gym.make(env_id), seed=0, verbose=0, **options)
+    from pwconvert.envs import make_env
+    from pwconvert.manifest import EnvSpec
+
+    env = make_env(EnvSpec(env_id, wrappers=WRAPPERS.get(name, ())))
+    model = getattr(sb3, algorithm)(policy, env, seed=0, verbose=0, **options)
     model.learn(total_timesteps=steps)
     path = folder / f"{name}.zip"
     model.save(path)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import quick_manifest
-from sb3_zoo import SPECS
+from sb3_zoo import SPECS, WRAPPERS
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box
@@ -28,10 +28,10 @@ runner = CliRunner()
 NAMES = sorted(SPECS)
 
 
-def _states(env_id: str, n: int = 120) -> np.ndarray:
-    spec = EnvSpec(env_id)
+def _states(env_id: str, n: int = 120, wrappers=()) -> np.ndarray:
+    spec = EnvSpec(env_id, wrappers=wrappers)
     _, space = spaces_of(make_env(spec), spec)
-    return run_episodes(spec, random_policy(space, 3), seed=7, steps=n).obs
+    return np.asarray(run_episodes(spec, random_policy(space, 3), seed=7, steps=n).obs)
 
 
 def _sb3_predict(zoo, obs: np.ndarray) -> np.ndarray:
@@ -45,24 +45,24 @@ def _sb3_predict(zoo, obs: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("name", NAMES)
 def test_rebuilt_policy_reproduces_sb3_predict(name: str, sb3_zoo) -> None:
     zoo = sb3_zoo(name)
-    spec = EnvSpec(zoo.env_id)
+    spec = EnvSpec(zoo.env_id, wrappers=WRAPPERS.get(name, ()))
     observation, space = spaces_of(make_env(spec), spec)
     black_box = load_black_box(zoo.path, AgentSpec(), observation)
     assert black_box.format == "sb3" and black_box.details["algorithm"].split()[0] in (zoo.algorithm, "actor-critic")
-    obs = _states(zoo.env_id).astype(observation.dtype)  # SB3 sees the env's own dtype (uint8 pixels)
-    ours, extras = black_box.act(obs.astype(np.float32), black_box.action_map(space))
+    obs = _states(zoo.env_id, wrappers=spec.wrappers)  # in the env's own dtype (uint8 pixels), as SB3 sees them
+    ours, extras = black_box.act(obs, black_box.action_map(space))
     theirs = _sb3_predict(zoo, obs)
     if space.discrete:
         np.testing.assert_array_equal(ours, theirs)
     else:
         np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-4)
     assert extras["latents"].shape == (len(obs), black_box.latent_size)
-    assert black_box.verify_split(obs.astype(np.float32), zoo.env_id) < 1e-3
+    assert black_box.verify_split(obs, zoo.env_id) < 1e-3
 
 
 HEADS = {"ppo": "action_net", "a2c": "action_net", "dqn": "q_net.q_net.4", "ppo-box": "action_net", "a2c-box": "action_net",
          "sac": "actor.mu", "td3": "actor.mu.4", "ppo-cnn": "action_net", "dqn-cnn": "q_net.q_net.0", "sac-cnn": "actor.mu",
-         "td3-cnn": "actor.mu.4"}
+         "td3-cnn": "actor.mu.4", "ppo-stacked": "action_net"}
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -77,7 +77,7 @@ def test_inspect_reads_the_zip_without_an_env(name: str, sb3_zoo) -> None:
 
 
 def _manifest_for(zoo, tmp_path: Path) -> Path:
-    spec = EnvSpec(zoo.env_id)
+    spec = EnvSpec(zoo.env_id, wrappers=WRAPPERS.get(zoo.path.stem, ()))
     _, space = spaces_of(make_env(spec), spec)
     if space.discrete:
         actions = [{"name": f"action {i}", "prototypes": [{"name": f"p{i}", "weight": 1.0, "state": {"select": "random"}}]} for i in range(space.size)]
@@ -89,8 +89,9 @@ def _manifest_for(zoo, tmp_path: Path) -> Path:
             ]}
             for i in range(space.size)
         ]
+    wrappers = [{"name": n, "kwargs": k} for n, k in WRAPPERS.get(zoo.path.stem, ())]
     return quick_manifest(
-        tmp_path / "m.yaml", name=zoo.path.stem, env={"id": zoo.env_id}, agent={"format": "sb3", "head": None},
+        tmp_path / "m.yaml", name=zoo.path.stem, env={"id": zoo.env_id, "wrappers": wrappers}, agent={"format": "sb3", "head": None},
         data={"episodes": 6, "seed": 0}, actions=actions,
     )
 
