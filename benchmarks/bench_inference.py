@@ -79,7 +79,7 @@ def fixed_cost_us() -> float:
     return 1e6 * per_call(lambda: session.run(None, x))
 
 
-def node_profile(model: Path, obs_shape: tuple[int, ...], runs: int = 3000) -> dict[str, object]:
+def node_profile(model: Path, space, runs: int = 3000) -> dict[str, object]:
     """onnxruntime's own profile of the bundle at batch 1: nodes after graph optimisation, median kernel time each."""
     import json as _json
     import tempfile
@@ -91,7 +91,9 @@ def node_profile(model: Path, obs_shape: tuple[int, ...], runs: int = 3000) -> d
     options.enable_profiling = True
     options.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
     session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
-    feed = {"obs": np.zeros((1, *obs_shape), np.float32)}
+    from pwconvert.runtime import input_dtype
+
+    feed = {"obs": random_observations(space, 1).astype(input_dtype(session))}
     for _ in range(runs):
         session.run(None, feed)
     events = _json.loads(Path(session.end_profiling()).read_text())
@@ -106,46 +108,61 @@ def node_profile(model: Path, obs_shape: tuple[int, ...], runs: int = 3000) -> d
     }
 
 
-def run(bundles: dict[str, Path], cnn: tuple[Path, Path] | None = None) -> dict:
-    """`bundles` maps each example to its wrapped bundle; `cnn` is (agent, bundle) of a CnnPolicy agent."""
+def measure(agent_path: Path, bundle_path: Path) -> dict:
+    """Bundle against the black box alone (same session settings), at batch 1 and 1024, and a node profile of each."""
     from pwconvert.agents import load_black_box
     from pwconvert.agents.sb3 import rebuild
     from pwconvert.agents.torch_agents import load_torchscript
     from pwconvert.manifest import AgentSpec
-    from pwconvert.runtime import SESSION_OPTIONS, Bundle, make_session  # noqa: F401 - SESSION_OPTIONS reported
+    from pwconvert.runtime import Bundle, input_dtype, make_session
+
+    bundle = Bundle.load(bundle_path)
+    black_box = load_black_box(agent_path, AgentSpec(head=bundle.meta["source_agent"]["head"]), bundle.observation_space)
+    alone = black_box_graph(black_box, bundle.action_space).SerializeToString()
+    module = load_torchscript(agent_path) if agent_path.suffix == ".pt" else rebuild(agent_path, bundle.observation_space).actor
+    discrete = bundle.action_space.discrete
+    entry: dict[str, dict] = {}
+    for batch in (1, 1024):
+        obs = random_observations(bundle.observation_space, batch)
+        row = {}
+        chosen = bundle.meta["runtime"]["intra_op_num_threads"]
+        row["threads_chosen_by_wrap"] = "one" if chosen == 1 else "onnxruntime's pool"
+        for label, threads in (("chosen", chosen), ("one_thread", 1), ("ort_default_threads", 0)):
+            ours = make_session(bundle_path / "model.onnx", {"intra_op_num_threads": threads})
+            theirs = make_session(alone, {"intra_op_num_threads": threads})
+            ours_feed, theirs_feed = {"obs": obs.astype(input_dtype(ours))}, {"obs": obs.astype(np.float32)}
+            row[f"bundle_onnx_{label}_us"] = 1e6 * per_call(lambda: ours.run(None, ours_feed))
+            row[f"black_box_onnx_{label}_us"] = 1e6 * per_call(lambda: theirs.run(None, theirs_feed))
+        row["bundle_runtime_act_us"] = 1e6 * per_call(lambda: bundle.act(obs))
+        tensor = torch.from_numpy(obs.astype(np.float32))
+        with torch.no_grad():
+            row["black_box_torch_eager_us"] = 1e6 * per_call(lambda: module(tensor).argmax(dim=-1) if discrete else module(tensor))
+        row["overhead_vs_black_box_onnx"] = row["bundle_onnx_chosen_us"] / row["black_box_onnx_chosen_us"]
+        row["speedup_vs_torch_eager"] = row["black_box_torch_eager_us"] / row["bundle_onnx_chosen_us"]
+        entry[f"batch_{batch}"] = row
+    entry["profile_batch_1"] = {"bundle": node_profile(bundle_path / "model.onnx", bundle.observation_space)}
+    profiled_alone = Path(tempfile.mkdtemp()) / "black_box.onnx"
+    profiled_alone.write_bytes(alone)
+    entry["profile_batch_1"]["black_box"] = node_profile(profiled_alone, bundle.observation_space)
+    return entry
+
+
+def random_observations(space, batch: int) -> np.ndarray:
+    """Inputs of the right shape and kind: frames of random pixels, or standard normal features."""
+    rng = np.random.default_rng(0)
+    if space.dtype == "uint8":
+        return rng.integers(0, 256, size=(batch, *space.shape), dtype=np.uint8)
+    return rng.normal(size=(batch, *space.shape)).astype(np.float32)
+
+
+def run(bundles: dict[str, Path], cnn: tuple[Path, Path] | None = None) -> dict:
+    """`bundles` maps each example to its wrapped bundle; `cnn` is (agent, bundle) of a CnnPolicy agent."""
+    from pwconvert.runtime import SESSION_OPTIONS, Bundle
 
     results = {"session_options": SESSION_OPTIONS, "fixed_cost_us": fixed_cost_us()}
     cases = [(EXAMPLES / name / agent, bundles[name]) for name, agent in CASES] + ([cnn] if cnn else [])
     for agent_path, bundle_path in cases:
-        bundle = Bundle.load(bundle_path)
-        meta_agent = AgentSpec(head=bundle.meta["source_agent"]["head"])
-        black_box = load_black_box(agent_path, meta_agent, bundle.observation_space)
-        alone = black_box_graph(black_box, bundle.action_space).SerializeToString()
-        module = load_torchscript(agent_path) if agent_path.suffix == ".pt" else rebuild(agent_path, bundle.observation_space).actor
-        discrete = bundle.action_space.discrete
-        entry: dict[str, dict] = {}
-        for batch in (1, 1024):
-            obs = np.random.default_rng(0).normal(size=(batch, *bundle.observation_space.shape)).astype(np.float32)
-            feed = {"obs": obs}
-            row = {}
-            chosen = bundle.meta["runtime"]["intra_op_num_threads"]
-            row["threads_chosen_by_wrap"] = "one" if chosen == 1 else "onnxruntime's pool"
-            for label, threads in (("chosen", chosen), ("one_thread", 1), ("ort_default_threads", 0)):
-                ours = make_session(bundle_path / "model.onnx", {"intra_op_num_threads": threads})
-                theirs = make_session(alone, {"intra_op_num_threads": threads})
-                row[f"bundle_onnx_{label}_us"] = 1e6 * per_call(lambda: ours.run(None, feed))
-                row[f"black_box_onnx_{label}_us"] = 1e6 * per_call(lambda: theirs.run(None, feed))
-            row["bundle_runtime_act_us"] = 1e6 * per_call(lambda: bundle.act(obs))
-            tensor = torch.from_numpy(obs)
-            with torch.no_grad():
-                row["black_box_torch_eager_us"] = 1e6 * per_call(lambda: module(tensor).argmax(dim=-1) if discrete else module(tensor))
-            row["overhead_vs_black_box_onnx"] = row["bundle_onnx_chosen_us"] / row["black_box_onnx_chosen_us"]
-            row["speedup_vs_torch_eager"] = row["black_box_torch_eager_us"] / row["bundle_onnx_chosen_us"]
-            entry[f"batch_{batch}"] = row
-        entry["profile_batch_1"] = {"bundle": node_profile(bundle_path / "model.onnx", bundle.observation_space.shape)}
-        profiled_alone = Path(tempfile.mkdtemp()) / "black_box.onnx"
-        profiled_alone.write_bytes(alone)
-        entry["profile_batch_1"]["black_box"] = node_profile(profiled_alone, bundle.observation_space.shape)
-        label = bundle.meta["env"]["id"] + ("" if bundle_path in bundles.values() else f" ({bundle.meta['source_agent']['details'].get('policy', '')}, untrained)")
-        results[label] = entry
+        meta = Bundle.load(bundle_path).meta
+        label = meta["env"]["id"] + ("" if bundle_path in bundles.values() else f" ({meta['source_agent']['details'].get('policy', '')}, untrained)")
+        results[label] = measure(agent_path, bundle_path)
     return results

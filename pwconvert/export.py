@@ -21,7 +21,7 @@ from pwconvert.agents.onnx_graph import LATENT
 from pwconvert.tolerances import compare_outputs
 from pwconvert.errors import ExportError
 from pwconvert.model import ExportedPolicy
-from pwconvert.runtime import OUTPUTS, input_dtype, make_session
+from pwconvert.runtime import OUTPUTS, make_session, run_chunked
 from pwconvert.torch_onnx import export_module
 
 EXPORT_RTOL = 1e-5
@@ -111,11 +111,10 @@ class LatentProbe:
         probe.CopyFrom(model)
         probe.graph.output.append(onnx.helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, None))
         self._session = make_session(probe.SerializeToString())
-        self._feed = input_dtype(self._session)
 
     def run(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """(z, the three outputs) for a batch of observations."""
-        *outputs, z = self._session.run([*OUTPUTS, LATENT], {"obs": np.ascontiguousarray(obs, dtype=self._feed)})
+        *outputs, z = run_chunked(self._session, [*OUTPUTS, LATENT], obs)
         return z, dict(zip(OUTPUTS, outputs))
 
 

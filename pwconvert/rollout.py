@@ -11,6 +11,7 @@ states it visits as it goes (`labelled`).
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import weakref
@@ -36,24 +37,40 @@ ON_DISK_ELEMENTS = 4096
 class Rows:
     """Read-only rows of an (N, ...) array kept on disk, in the order given: `rows[i]`, `rows[index_array]`.
 
-    Indexing returns an in-memory copy of just the rows asked for; the file goes when the object does.
+    Indexing reads just the rows asked for into a new array (positional reads, not a memory map, so the process
+    holds only what it asked for and its peak memory says so); the file goes when the object does.
     """
 
     def __init__(self, path: Path, dtype: np.dtype, shape: tuple[int, ...], order: np.ndarray, folder: Path) -> None:
-        self._array = np.memmap(path, dtype=dtype, mode="r", shape=shape)
+        self._file = open(path, "rb")  # noqa: SIM115 - closed by the finalizer, with the folder
         self._order = order
-        self.dtype, self.shape, self.ndim = self._array.dtype, (len(order), *shape[1:]), len(shape)
-        weakref.finalize(self, shutil.rmtree, folder, True)
+        self.dtype, self.shape, self.ndim = np.dtype(dtype), (len(order), *shape[1:]), len(shape)
+        self._row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        weakref.finalize(self, _close_and_remove, self._file, folder)
 
     def __len__(self) -> int:
         return len(self._order)
 
     def __getitem__(self, index):
-        return np.array(self._array[self._order[index]])
+        rows = self._order[index]
+        single = np.ndim(rows) == 0
+        rows = np.atleast_1d(rows)
+        out = np.empty((len(rows), *self.shape[1:]), self.dtype)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        for i, row in enumerate(rows):
+            got = os.preadv(self._file.fileno(), [flat[i]], int(row) * self._row_bytes)
+            if got != self._row_bytes:
+                raise OSError(f"observation store {self._file.name}: row {int(row)} is short ({got} of {self._row_bytes} bytes)")
+        return out[0] if single else out
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         """All rows in memory (np.asarray(rows)): for small data sets and tests, not for a whole pixel dataset."""
         return self[:] if dtype is None else self[:].astype(dtype)
+
+
+def _close_and_remove(file, folder: Path) -> None:
+    file.close()
+    shutil.rmtree(folder, True)
 
 
 class _ObsStore:

@@ -70,6 +70,21 @@ def input_dtype(session: ort.InferenceSession) -> np.dtype:
     return np.dtype(np.uint8) if session.get_inputs()[0].type == "tensor(uint8)" else np.dtype(np.float32)
 
 
+CHUNK_ELEMENTS = 1 << 22
+"""Observation elements per onnxruntime call when a large batch is pushed through a graph (checks, calibration):
+a CNN's float copies and feature maps of thousands of frames at once would take gigabytes."""
+
+
+def run_chunked(session: ort.InferenceSession, outputs: list[str], obs: np.ndarray) -> list[np.ndarray]:
+    """`session.run(outputs, {"obs": obs})` in row chunks of at most CHUNK_ELEMENTS input elements, concatenated."""
+    dtype = input_dtype(session)
+    rows = max(1, CHUNK_ELEMENTS // max(1, int(np.prod(obs.shape[1:]))))
+    if len(obs) <= rows:
+        return session.run(outputs, {"obs": np.ascontiguousarray(obs, dtype=dtype)})
+    parts = [session.run(outputs, {"obs": np.ascontiguousarray(obs[i:i + rows], dtype=dtype)}) for i in range(0, len(obs), rows)]
+    return [np.concatenate([part[k] for part in parts]) for k in range(len(outputs))]
+
+
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:

@@ -26,7 +26,7 @@ class ObservationSpace:
     low: np.ndarray
     high: np.ndarray
     dtype: str = "float32"
-    """The environment's dtype (uint8 for pixels); the model's input is float32 whatever it is."""
+    """The environment's dtype: uint8 for pixels, which the bundle's graph then takes as they come (and casts inside)."""
 
     @property
     def is_image(self) -> bool:

@@ -16,7 +16,7 @@ import onnx
 from pwconvert.actions import ActionMap
 from pwconvert.agents.onnx_graph import LATENT, LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
 from pwconvert.errors import AgentError, EnvironmentSpecError
-from pwconvert.runtime import make_session
+from pwconvert.runtime import make_session, run_chunked
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 HEAD_OUTPUT = "pwconvert_head_output"
@@ -71,7 +71,7 @@ class BlackBox:
             graph.graph.node.append(onnx.helper.make_node("Gemm", [LATENT, "pwconvert_head_weight", "pwconvert_head_bias"], [HEAD_OUTPUT], transB=1))
             graph.graph.output.append(onnx.helper.make_tensor_value_info(HEAD_OUTPUT, onnx.TensorProto.FLOAT, ["batch", self.output_size]))
             self._session = make_session(graph.SerializeToString())
-        return self._session.run(outputs, {"obs": np.ascontiguousarray(obs, dtype=np.float32)})
+        return run_chunked(self._session, outputs, obs)
 
     def latents(self, obs: np.ndarray) -> np.ndarray:
         """z = f_enc(obs) for a batch, with onnxruntime."""

@@ -1,0 +1,54 @@
+"""The committed pixel examples (CarRacing-v3 and Atari Breakout) wrap with their own manifests, on less data.
+
+The full wraps take minutes (CarRacing renders ~150 frames/s); their reward and fidelity are measured by the
+commands in README.md and recorded in the closing notes. Here each manifest runs as committed except for the
+amount of data, the epochs and the evaluation episodes, which proves the real agent, environment, wrappers and
+prototypes go through the whole pipeline, and that the bundle runs on raw observations with onnxruntime alone.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import yaml
+from PIL import Image
+
+from conftest import ROOT
+from pwconvert.envs import make_env
+from pwconvert.manifest import EnvSpec
+from pwconvert.validate import validate_bundle
+from pwconvert.wrap import wrap
+
+EXAMPLES = ROOT / "examples"
+
+
+def shortened(name: str, folder: Path, steps: int) -> Path:
+    manifest = yaml.safe_load((EXAMPLES / name / "manifest.yaml").read_text())
+    manifest["data"] = {"steps": steps, "seed": 0, "num_envs": 4}
+    manifest["training"]["epochs"] = 2
+    manifest["evaluation"] = {"episodes": 0}
+    path = folder / "manifest.yaml"
+    path.write_text(yaml.safe_dump(manifest))
+    return path
+
+
+@pytest.mark.parametrize(("name", "steps", "shape"), [("carracing", 400, (96, 96, 3)), ("breakout", 800, (4, 84, 84))])
+def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape: tuple[int, ...], tmp_path: Path) -> None:
+    result = wrap(EXAMPLES / name / "agent.pt", shortened(name, tmp_path, steps), tmp_path / "out")
+    meta = json.loads((result.bundle / "bundle.json").read_text())
+    assert meta["model"]["input"] == {"name": "obs", "dtype": "uint8", "shape": ["batch", *shape]}
+    env = make_env(EnvSpec.from_json(meta["env"]))  # what an app rebuilds from the bundle alone
+    obs, _ = env.reset(seed=5)
+    assert obs.dtype == np.uint8 and obs.shape == shape
+    session = ort.InferenceSession(str(result.bundle / "model.onnx"), providers=["CPUExecutionProvider"])
+    action, _, similarities = session.run(None, {"obs": obs[None]})
+    assert env.action_space.contains(action[0] if meta["action_space"]["type"] == "discrete" else action[0].astype(np.float32))
+    assert similarities.shape == (1, len(meta["prototypes"]))
+    for prototype in meta["prototypes"]:
+        picture = Image.open(result.bundle / prototype["image"])
+        assert picture.width > 2 * shape[1]  # the rendered scene in colour beside the agent's own view
+    assert validate_bundle(result.bundle).passed
