@@ -7,6 +7,8 @@ point leaves no partial bundle, and an existing bundle is replaced only by a com
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import json
 import os
 import re
@@ -67,16 +69,71 @@ def file_hashes(root: Path) -> dict[str, str]:
     }
 
 
-def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path], None] | None = None) -> Path:
-    """Write, hash, check, then move into `out_dir/NAME.pwnet`; returns the final path."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    final = out_dir / f"{contents.name}.pwnet"
+def meta_text(meta: dict[str, Any]) -> str:
+    """bundle.json exactly as pwconvert writes it; `validate` requires the file to be this text of its own content,
+    so that an edit anywhere in it, even one that leaves the JSON meaning the same, is caught."""
+    return json.dumps(meta, indent=2) + "\n"
+
+
+def integrity(meta: dict[str, Any]) -> dict[str, str]:
+    """sha256 of bundle.json's content without `integrity` and `run`, and of `run` alone.
+
+    `run` (creation time, timings) is what differs between two wraps of the same inputs; hashing it apart keeps
+    content_sha256 identical across such wraps while an edit to either part is still detected.
+    """
+    content = {k: v for k, v in meta.items() if k not in ("integrity", "run")}
+    digest = lambda value: hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()  # noqa: E731
+    return {"content_sha256": digest(content), "run_sha256": digest(meta.get("run"))}
+
+
+def check_output(out_dir: Path, name: str, force: bool) -> Path:
+    """The bundle's final path, if it may be written: nothing there, or a bundle and `force`. Run before any work."""
+    final = Path(out_dir) / f"{name}.pwnet"
     if final.exists() and not (final / BUNDLE_JSON).is_file():
         raise BundleError(f"{final} exists and is not a pwconvert bundle; pwconvert will not replace it. Remove it or choose another -o.")
-    staging = Path(tempfile.mkdtemp(prefix=f".{contents.name}.pwnet.", dir=out_dir))
+    if final.exists() and not force:
+        raise BundleError(f"{final} already exists. Pass --force to replace it (only once the new bundle is complete and validated), or choose another -o.")
+    return final
+
+
+def remove_stale_staging(out_dir: Path, name: str) -> list[Path]:
+    """Delete staging directories of `name` left by wraps that were killed (their process is gone); return them."""
+    removed = []
+    for path in Path(out_dir).glob(f".{name}.pwnet.*"):
+        pid = path.name[len(f".{name}.pwnet."):].split(".", 1)[0]
+        if path.is_dir() and pid.isdigit() and not alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def alive(pid: int) -> bool:
+    """Whether a process with this id exists (a staging directory or observation store may still be in use)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path], None] | None = None, force: bool = False) -> Path:
+    """Write, hash, check, then move into `out_dir/NAME.pwnet`; returns the final path.
+
+    The staging directory's name carries this process's id, so a later wrap can tell a killed wrap's leftovers
+    from a running one's.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    final = check_output(out_dir, contents.name, force)
+    remove_stale_staging(out_dir, contents.name)
+    staging = Path(tempfile.mkdtemp(prefix=f".{contents.name}.pwnet.{os.getpid()}.", dir=out_dir))
     try:
         onnx.save_model(contents.model, str(staging / MODEL), save_as_external_data=False)
-        save_file({k: np.ascontiguousarray(v) for k, v in contents.weights.items()}, str(staging / WEIGHTS), metadata=contents.weights_metadata)
+        # one metadata entry: safetensors keeps metadata in a hash map whose order changes from call to call, and two
+        # wraps of the same inputs must give the same bytes
+        metadata = {"pwconvert": json.dumps(contents.weights_metadata, sort_keys=True)}
+        save_file({k: np.ascontiguousarray(v) for k, v in contents.weights.items()}, str(staging / WEIGHTS), metadata=metadata)
         np.savez(staging / TEST_VECTORS, **contents.test_vectors)
         for rel, image in contents.images.items():
             (staging / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -88,10 +145,11 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
         for rel, render in contents.documents.items():
             (staging / rel).write_text(render(meta))
         meta["files"] = file_hashes(staging)
+        meta["integrity"] = integrity(meta)
         problems = schema_errors(meta, "bundle")
         if problems:
             raise BundleError("internal error: the bundle pwconvert built does not match schemas/bundle.schema.json: " + "; ".join(problems))
-        (staging / BUNDLE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+        (staging / BUNDLE_JSON).write_text(meta_text(meta))
         _normalise_permissions(staging)
         if check is not None:
             check(staging)
@@ -113,14 +171,16 @@ def refresh(path: Path, meta: dict[str, Any]) -> None:
 
     meta = dict(meta)
     meta.pop("files", None)
+    meta.pop("integrity", None)
     images = {rel: Image.open(path / rel) for rel in [*(p["image"] for p in meta["prototypes"]), SHEET]}
     for rel, text in ((MODEL_CARD, render_model_card(meta)), (REPORT, render_report(meta, images, SHEET))):
         _replace(path / rel, text)
     meta["files"] = file_hashes(path)
+    meta["integrity"] = integrity(meta)
     problems = schema_errors(meta, "bundle")
     if problems:
         raise BundleError(f"internal error: the refreshed bundle.json does not match schemas/bundle.schema.json: {'; '.join(problems)}")
-    _replace(path / BUNDLE_JSON, json.dumps(meta, indent=2) + "\n")
+    _replace(path / BUNDLE_JSON, meta_text(meta))
 
 
 def _replace(target: Path, text: str) -> None:
@@ -128,6 +188,16 @@ def _replace(target: Path, text: str) -> None:
     staging.write_text(text)
     os.chmod(staging, target.stat().st_mode & 0o777 if target.exists() else 0o644)
     os.replace(staging, target)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 with RENAME_EXCHANGE): at no instant is `b` missing."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
 def _normalise_permissions(root: Path) -> None:
@@ -139,8 +209,12 @@ def _normalise_permissions(root: Path) -> None:
 
 
 def _swap_into_place(staging: Path, final: Path) -> None:
+    """Rename the finished bundle into place; an old bundle there is swapped out in one step where Linux allows."""
     if not final.exists():
         staging.rename(final)
+        return
+    if _exchange(staging, final):
+        shutil.rmtree(staging, ignore_errors=True)  # the old bundle, now under the staging name
         return
     retired = Path(tempfile.mkdtemp(prefix=f".{final.name}.old.", dir=final.parent))
     retired.rmdir()

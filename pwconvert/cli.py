@@ -41,11 +41,14 @@ def _fail(exc: PWConvertError) -> NoReturn:
 
 
 def _run(action: Callable[[], T]) -> T:
-    """Call the library; a PWConvertError becomes a message and its exit code."""
+    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C a line and exit 130."""
     try:
         return action()
     except PWConvertError as exc:
         _fail(exc)
+    except KeyboardInterrupt:
+        err.print("[bold red]interrupted:[/] stopped before finishing; nothing was written (an existing bundle is untouched).", markup=True, highlight=False)
+        raise typer.Exit(130) from None
 
 
 def _version(value: bool) -> None:
@@ -70,11 +73,13 @@ def wrap(
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module (runs code from the file).")] = False,
     vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file whose observation statistics join the graph.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing NAME.pwnet/ (only once the new one is complete and validated).")] = False,
 ) -> None:
     """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
     from pwconvert.wrap import wrap as run_wrap
 
-    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(), vecnormalize=vecnormalize))
+    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(),
+                                   vecnormalize=vecnormalize, force=force))
     out.print(_wrap_table(result))
     out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
 

@@ -14,7 +14,7 @@ from typing import Any, Literal
 import yaml
 
 from pwconvert.errors import ManifestError
-from pwconvert.schema_validation import schema_errors
+from pwconvert.schema_validation import schema_problems
 
 StateKind = Literal["class_mean", "random", "index", "file", "ideal"]
 Activation = Literal["identity", "tanh", "sigmoid", "relu"]
@@ -170,23 +170,58 @@ def load_manifest(path: str | Path) -> Manifest:
     if not path.is_file():
         raise ManifestError(f"{path}: manifest file not found. Pass the path of a YAML manifest (see README.md).")
     try:
-        raw = yaml.safe_load(path.read_text())
+        text = path.read_text()
+        raw = yaml.safe_load(text)
+        lines = yaml_lines(yaml.compose(text))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ManifestError(f"{path}: not valid YAML{where}: {getattr(exc, 'problem', exc)}. Fix the syntax.") from None
     except UnicodeDecodeError:
         raise ManifestError(f"{path}: not a text file; a manifest is YAML text.") from None
-    return parse_manifest(raw, path)
+    except DuplicateKey as exc:
+        raise ManifestError(f"{path}: {exc}.") from None
+    except RecursionError:
+        raise ManifestError(f"{path}: the YAML nests too deeply to be a manifest. Fix the file.") from None
+    return parse_manifest(raw, path, lines)
 
 
-def parse_manifest(raw: Any, path: Path) -> Manifest:
-    """Build a Manifest from already-parsed YAML; `path` locates relative files and names the file in errors."""
+class DuplicateKey(ValueError):
+    """A mapping in the manifest gives the same key twice."""
+
+
+def yaml_lines(node: Any, prefix: tuple[Any, ...] = ()) -> dict[tuple[Any, ...], int]:
+    """Line number (1-based) of every key and list item in a composed YAML document, by its path."""
+    lines: dict[tuple[Any, ...], int] = {}
+    if node is None:
+        return lines
+    lines[prefix] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        seen: set[Any] = set()
+        for key, value in node.value:
+            path = (*prefix, key.value if isinstance(key, yaml.ScalarNode) else key.start_mark.line)
+            if path[-1] in seen:
+                raise DuplicateKey(f"line {key.start_mark.line + 1}: the key '{path[-1]}' appears twice in the same mapping; YAML would silently keep the last. Keep one")
+            seen.add(path[-1])
+            lines.update(yaml_lines(value, path))
+            lines[path] = key.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            lines.update(yaml_lines(item, (*prefix, i)))
+    return lines
+
+
+def parse_manifest(raw: Any, path: Path, lines: dict[tuple[Any, ...], int] | None = None) -> Manifest:
+    """Build a Manifest from already-parsed YAML; `path` locates relative files and names the file in errors.
+
+    `lines` (path in the document -> line) lets each schema error point at its line in the YAML file.
+    """
     if not isinstance(raw, dict):
         raise ManifestError(f"{path}: a manifest is a YAML mapping with keys pwconvert, env and actions; found {type(raw).__name__}.")
-    problems = schema_errors(raw, "manifest")
+    problems = schema_problems(raw, "manifest")
     if problems:
-        raise ManifestError(f"{path}: the manifest does not match schemas/manifest.schema.json: " + "; ".join(problems) + ".")
+        located = [_at_line(where, text, lines or {}) for where, text in problems]
+        raise ManifestError(f"{path}: the manifest does not match schemas/manifest.schema.json: " + "; ".join(located) + ".")
     base = path.parent
     env = EnvSpec.from_json(raw["env"])
     data_raw = raw.get("data") or {}
@@ -212,6 +247,14 @@ def parse_manifest(raw: Any, path: Path) -> Manifest:
         training=TrainingConfig(**(raw.get("training") or {})),
         evaluation=EvaluationSpec(**(raw.get("evaluation") or {})),
     )
+
+
+def _at_line(where: tuple[Any, ...], text: str, lines: dict[tuple[Any, ...], int]) -> str:
+    """`text` prefixed with the YAML line of `where` (or of its nearest enclosing entry)."""
+    for depth in range(len(where), -1, -1):
+        if where[:depth] in lines:
+            return f"line {lines[where[:depth]]}: {text}"
+    return text
 
 
 def _parse_action(raw: dict[str, Any], base: Path) -> ActionSpec:

@@ -18,10 +18,12 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pwconvert.envs import make_env
+from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
 from pwconvert.progress import Progress
 from pwconvert.spaces import ActionSpace
@@ -73,6 +75,31 @@ def _close_and_remove(file, folder: Path) -> None:
     shutil.rmtree(folder, True)
 
 
+def _env_call(spec: EnvSpec, slot: _Slot, what: str, call: Callable[[], Any]) -> Any:
+    """`call()`, with an exception from the environment turned into a message saying where it happened."""
+    try:
+        return call()
+    except Exception as exc:  # noqa: BLE001 - any failure inside the user's environment
+        raise EnvironmentSpecError(
+            f"env '{spec.id}' raised {type(exc).__name__}: {exc} in {what} (episode {slot.episode}, step {slot.step}). "
+            "The environment failed, not pwconvert: fix the environment, its env.kwargs or env.wrappers, and run again."
+        ) from exc
+
+
+STORE_PREFIX = "pwconvert-obs-"
+"""Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
+
+
+def _remove_stale_stores() -> None:
+    """Delete observation stores left in the temporary directory by wraps that were killed (SIGKILL skips cleanup)."""
+    from pwconvert.bundle import alive
+
+    for path in Path(tempfile.gettempdir()).glob(f"{STORE_PREFIX}*"):
+        pid = path.name[len(STORE_PREFIX):].split(".", 1)[0]
+        if path.is_dir() and pid.isdigit() and not alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+
+
 class _ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
@@ -86,7 +113,8 @@ class _ObsStore:
         if self.sample is None:
             self.sample = batch[0]
             if batch[0].size >= ON_DISK_ELEMENTS:
-                self.folder = Path(tempfile.mkdtemp(prefix="pwconvert-obs-"))
+                _remove_stale_stores()
+                self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
                 self.file = open(self.folder / "obs.bin", "wb")
         if self.file is not None:
             self.file.write(np.ascontiguousarray(batch).tobytes())
@@ -181,7 +209,7 @@ def run_episodes(
         returns.append(0.0)
         lengths.append(0)
         complete.append(False)
-        slot.obs, _ = slot.env.reset(seed=seeds[-1])
+        slot.obs, _ = _env_call(spec, slot, "reset", lambda: slot.env.reset(seed=seeds[-1]))
         return True
 
     def _finish(slot: _Slot) -> None:
@@ -202,7 +230,7 @@ def run_episodes(
         still = []
         # Python ints for Discrete (what gymnasium expects), rows of the array for Box
         for slot, action in zip(active, actions.tolist() if actions.ndim == 1 else actions):
-            slot.obs, reward, terminated, truncated, _ = slot.env.step(action)
+            slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
             slot.step += 1
             slot.total += reward
             if terminated or truncated:

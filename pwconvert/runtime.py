@@ -46,10 +46,15 @@ def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = No
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
-def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.15) -> dict[str, Any]:
-    """SESSION_OPTIONS with the thread count (1, or onnxruntime's pool) that runs this graph fastest at batch 1.
+POOL_MARGIN = 1.3
+"""onnxruntime's thread pool is chosen only when it is this much faster at batch 1: the choice is recorded in
+bundle.json, and two wraps of the same inputs must give the same bundle, which a coin-flip timing would not."""
 
-    The measured latencies are returned with the choice, so the bundle records why it was made.
+
+def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.15) -> tuple[dict[str, Any], dict[str, float]]:
+    """SESSION_OPTIONS with the thread count (1, or onnxruntime's pool) for this graph, and the batch-1 latencies (us).
+
+    One thread wins for small (MLP) graphs; the pool wins clearly for CNNs.
     """
     measured = {}
     for threads in (1, 0):
@@ -61,8 +66,8 @@ def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: floa
             session.run(None, feed)
             calls += 1
         measured[threads] = (time.perf_counter() - started) / calls * 1e6
-    best = min(measured, key=measured.get)
-    return {**SESSION_OPTIONS, "intra_op_num_threads": best, "batch_1_latency_us": {"1 thread": measured[1], "all threads": measured[0]}}
+    best = 0 if measured[1] > POOL_MARGIN * measured[0] else 1
+    return {**SESSION_OPTIONS, "intra_op_num_threads": best}, {"1 thread": measured[1], "all threads": measured[0]}
 
 
 def input_dtype(session: ort.InferenceSession) -> np.dtype:
@@ -192,13 +197,24 @@ class Bundle:
         return cls(path, meta, make_session(model_path, settings))
 
     def _batch(self, obs: Any) -> tuple[np.ndarray, bool]:
-        array = np.asarray(obs, dtype=self.input_dtype)
+        """`obs` as the graph's input batch; a wrong shape, kind or value is refused, never silently turned into an action."""
+        raw = np.asarray(obs)
         shape = self.observation_space.shape
-        if array.shape == shape:
-            return array[None], True
-        if array.shape[1:] == shape:
-            return array, False
-        raise ValueError(f"observation has shape {array.shape}; this bundle takes {shape} or a batch (B, {', '.join(map(str, shape))})")
+        if raw.dtype.kind not in "biuf":
+            raise ValueError(f"observation has dtype {raw.dtype}; this bundle takes numbers ({self.input_dtype.name}) of shape {shape} or a batch of them")
+        if raw.shape != shape and raw.shape[1:] != shape:
+            raise ValueError(f"observation has shape {raw.shape}; this bundle takes {shape} or a batch (B, {', '.join(map(str, shape))})")
+        if self.input_dtype == np.uint8:
+            if raw.dtype.kind == "f":
+                raise ValueError(f"observation has dtype {raw.dtype}; this bundle takes uint8 frames exactly as the environment gives them "
+                                 "(0..255, unscaled): the scaling the agent expects happens inside the graph")
+            if raw.size and (raw.min() < 0 or raw.max() > 255):
+                raise ValueError(f"observation values range over {raw.min()}..{raw.max()}; uint8 frames lie in 0..255")
+        elif raw.dtype.kind == "f" and not np.isfinite(raw).all():
+            bad = int(np.size(raw) - np.isfinite(raw).sum())
+            raise ValueError(f"observation has {bad} NaN or infinite value(s); the bundle's action would be meaningless. Check the environment or the preprocessing")
+        array = raw.astype(self.input_dtype, copy=False)
+        return (array[None], True) if raw.shape == shape else (array, False)
 
     def run(self, obs: Any) -> dict[str, np.ndarray]:
         """All three outputs for a batch (or one observation, as a batch of 1)."""

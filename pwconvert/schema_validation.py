@@ -26,12 +26,18 @@ def field_path(path: Any) -> str:
     return out or "(top level)"
 
 
+def _show(value: Any) -> str:
+    """A value as the user wrote it, shortened; YAML can give values JSON cannot encode (dates), so fall back to str."""
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _describe(error: jsonschema.ValidationError) -> str:
     """One sentence saying what is wrong with one field and how to fix it."""
     where = field_path(error.absolute_path)
     if error.validator == "additionalProperties":
         allowed = sorted(error.schema.get("properties", {}))
-        extra = sorted(set(error.instance) - set(allowed))
+        extra = sorted(str(k) for k in set(error.instance) - set(allowed))
         hints = []
         for key in extra:
             close = difflib.get_close_matches(key, allowed, n=1)
@@ -41,14 +47,14 @@ def _describe(error: jsonschema.ValidationError) -> str:
         return f"{where}: {error.message}; add it"
     if error.validator == "oneOf" and where.endswith(".state"):
         return (
-            f"{where}: {json.dumps(error.instance)} is not a prototype state; use one of "
+            f"{where}: {_show(error.instance)} is not a prototype state; use one of "
             "{select: class_mean}, {select: random}, {index: N}, {file: state.npy}, {ideal: [a1, a2, ...]}"
         )
     if error.validator == "enum":
         choices = ", ".join(json.dumps(v) for v in error.validator_value)
-        return f"{where}: {json.dumps(error.instance)} is not allowed; choose one of {choices}"
+        return f"{where}: {_show(error.instance)} is not allowed; choose one of {choices}"
     if error.validator == "type":
-        return f"{where}: {json.dumps(error.instance)} should be of type {error.validator_value}"
+        return f"{where}: {_show(error.instance)} should be of type {error.validator_value}"
     if error.validator == "not" and where == "data":
         return "data: give either 'episodes' or 'steps', not both"
     return f"{where}: {error.message}"
@@ -61,8 +67,13 @@ def _registry() -> Registry:
     return Registry().with_resources((schema["$id"], Resource.from_contents(schema)) for schema in schemas)
 
 
-def schema_errors(instance: Any, schema_name: str, limit: int = 8) -> list[str]:
-    """Every schema violation of `instance` (up to `limit`), as actionable sentences, in document order."""
+def schema_problems(instance: Any, schema_name: str, limit: int = 8) -> list[tuple[tuple[Any, ...], str]]:
+    """Every schema violation of `instance` (up to `limit`) as (path in the document, actionable sentence), in document order."""
     validator = jsonschema.Draft202012Validator(load_schema(schema_name), registry=_registry())
     errors = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.absolute_path])
-    return [_describe(e) for e in errors[:limit]]
+    return [(tuple(e.absolute_path), _describe(e)) for e in errors[:limit]]
+
+
+def schema_errors(instance: Any, schema_name: str, limit: int = 8) -> list[str]:
+    """Every schema violation of `instance` (up to `limit`), as actionable sentences, in document order."""
+    return [text for _, text in schema_problems(instance, schema_name, limit)]

@@ -111,12 +111,21 @@ def _schema(ctx: _Context) -> Outcome:
 
 
 def _files(ctx: _Context) -> Outcome:
+    from pwconvert.bundle import integrity, meta_text
+
+    problems = []
+    if (ctx.path / BUNDLE_JSON).read_text() != meta_text(ctx.meta):
+        problems.append(f"{BUNDLE_JSON}: not the text pwconvert wrote for its content (edited?)")
+    recorded_integrity = ctx.meta.get("integrity") or {}
+    for key, value in integrity(ctx.meta).items():
+        if recorded_integrity.get(key) != value:
+            problems.append(f"{BUNDLE_JSON}: {key} differs ({'content' if key == 'content_sha256' else 'run section'} changed)")
     recorded: dict[str, str] = ctx.meta.get("files") or {}
     actual = file_hashes(ctx.path)
     missing = sorted(set(recorded) - set(actual))
     changed = sorted(f for f in set(recorded) & set(actual) if recorded[f] != actual[f])
     unlisted = sorted(set(actual) - set(recorded))
-    problems = [f"{f}: missing" for f in missing] + [f"{f}: sha256 differs" for f in changed] + [f"{f}: not listed in {BUNDLE_JSON}" for f in unlisted]
+    problems += [f"{f}: missing" for f in missing] + [f"{f}: sha256 differs" for f in changed] + [f"{f}: not listed in {BUNDLE_JSON}" for f in unlisted]
     return (not problems and bool(recorded), "; ".join(problems) or f"{len(recorded)} files match their sha256")
 
 

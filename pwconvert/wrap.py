@@ -23,7 +23,7 @@ import torch
 from pwconvert import BUNDLE_FORMAT_VERSION, __version__
 from pwconvert.actions import ActionMap
 from pwconvert.agents import BlackBox, check_spaces, load_black_box
-from pwconvert.bundle import MODEL, MODEL_CARD, REPORT, SHEET, BundleContents, slug, write_bundle
+from pwconvert.bundle import MODEL, MODEL_CARD, REPORT, SHEET, BundleContents, check_output, slug, write_bundle
 from pwconvert.envs import can_render, make_env, spaces_of
 from pwconvert.errors import AgentError, ValidationFailed
 from pwconvert.export import (
@@ -116,6 +116,7 @@ class _Run:
     export_check: ExportCheck
     evaluation: dict[str, Any] | None
     session_options: dict[str, Any]
+    latencies: dict[str, float]
     familiarity: dict[str, Any]
 
 
@@ -127,12 +128,17 @@ def wrap(
     trust: bool = False,
     show_progress: bool = False,
     vecnormalize: str | Path | None = None,
+    force: bool = False,
 ) -> WrapResult:
-    """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails."""
+    """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
+
+    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
+    """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
     if seed is not None:
         manifest = manifest.with_seed(seed)
+    check_output(Path(out_dir), manifest.name, force)
     env = make_env(manifest.env)
     observation, action_space = spaces_of(env, manifest.env)
     renders = can_render(env)
@@ -167,7 +173,7 @@ def wrap(
         model = export_policy(black_box, policy, _graph_metadata(manifest, prototypes, action_space, observation.shape), uint8_input=observation.dtype == "uint8")
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
-        session_options = tune_session_options(model.SerializeToString(), observation.shape)
+        session_options, latencies = tune_session_options(model.SerializeToString(), observation.shape)
         familiarity = _calibrate_familiarity(probe, data, splits)
 
     evaluation = None
@@ -177,7 +183,7 @@ def wrap(
 
     run = _Run(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe,
-        export_check, evaluation, session_options, familiarity,
+        export_check, evaluation, session_options, latencies, familiarity,
     )
     with stage("bundle"):
         meta = _bundle_meta(run)
@@ -209,7 +215,7 @@ def wrap(
             if not reports[-1].passed:
                 raise ValidationFailed("the bundle pwconvert built fails its own validation, so it was not written:\n" + reports[-1].text())
 
-        final = write_bundle(Path(out_dir), contents, check=gate)
+        final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb)
@@ -353,7 +359,11 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         "pwconvert_bundle": BUNDLE_FORMAT_VERSION,
         "pwconvert_version": __version__,
         "name": manifest.name,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "run": {  # what differs between two wraps of the same inputs; bundle.json's integrity hashes it apart
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "training_seconds": round(run.trained.seconds, 3),
+            "batch_1_latency_us": run.latencies,
+        },
         "source_agent": {
             "file": black_box.path.name,
             "format": black_box.format,
@@ -383,7 +393,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         },
         "runtime": run.session_options,
         "familiarity": run.familiarity,
-        "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "seconds": round(run.trained.seconds, 3), "torch": torch.__version__},
+        "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "torch": torch.__version__},
         "data": {
             "episodes": int(len(data.episode_seeds)),
             "states": len(data),

@@ -94,3 +94,14 @@ def bundle_copy(example_wrap, tmp_path: Path) -> Path:
     target = tmp_path / example_wrap.bundle.name
     shutil.copytree(example_wrap.bundle, target)
     return target
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """What the reliability tests tried (malformed manifests, corrupt checkpoints, tamperings, interruptions)."""
+    import tally
+
+    lines = tally.summary_lines()
+    if lines:
+        terminalreporter.section("reliability: attempts")
+        for line in lines:
+            terminalreporter.write_line(line)

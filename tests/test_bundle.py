@@ -72,15 +72,18 @@ def test_a_failure_keeps_the_previous_bundle(tmp_path: Path, example_meta: dict)
         raise Boom("no")
 
     with pytest.raises(Boom):
-        write_bundle(tmp_path, _contents(example_meta), check=check)
+        write_bundle(tmp_path, _contents(example_meta), check=check, force=True)
     assert (first / "bundle.json").read_text() == before
     assert [p.name for p in tmp_path.iterdir()] == ["demo.pwnet"]
 
 
-def test_replaces_a_previous_bundle(tmp_path: Path, example_meta: dict) -> None:
+def test_replaces_a_previous_bundle_only_with_force(tmp_path: Path, example_meta: dict) -> None:
     write_bundle(tmp_path, _contents(example_meta))
     (tmp_path / "demo.pwnet" / "stale.txt").write_text("old")
-    final = write_bundle(tmp_path, _contents(example_meta))
+    with pytest.raises(BundleError, match="already exists. Pass --force"):
+        write_bundle(tmp_path, _contents(example_meta))
+    assert (tmp_path / "demo.pwnet" / "stale.txt").is_file()
+    final = write_bundle(tmp_path, _contents(example_meta), force=True)
     assert not (final / "stale.txt").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demo.pwnet"]
 

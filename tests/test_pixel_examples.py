@@ -20,6 +20,7 @@ from PIL import Image
 from conftest import ROOT
 from pwconvert.envs import make_env
 from pwconvert.manifest import EnvSpec
+from pwconvert.runtime import Bundle
 from pwconvert.validate import validate_bundle
 from pwconvert.wrap import wrap
 
@@ -48,6 +49,10 @@ def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape
     action, _, similarities = session.run(None, {"obs": obs[None]})
     assert env.action_space.contains(action[0] if meta["action_space"]["type"] == "discrete" else action[0].astype(np.float32))
     assert similarities.shape == (1, len(meta["prototypes"]))
+    bundle = Bundle.load(result.bundle)
+    assert bundle.act(obs) is not None
+    with pytest.raises(ValueError, match="uint8 frames exactly as the environment gives them"):
+        bundle.act(obs.astype(np.float32) / 255.0)  # frames scaled by the app: refused, not silently misread
     for prototype in meta["prototypes"]:
         picture = Image.open(result.bundle / prototype["image"])
         assert picture.width > 2 * shape[1]  # the rendered scene in colour beside the agent's own view

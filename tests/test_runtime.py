@@ -66,13 +66,15 @@ def test_not_a_bundle(tmp_path: Path) -> None:
         Bundle.load(tmp_path)
 
 
-def test_wrap_records_the_faster_thread_setting_and_load_uses_it(example_wrap, bundle_copy: Path) -> None:
+def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wrap, bundle_copy: Path) -> None:
     import json
 
-    runtime = json.loads((example_wrap.bundle / "bundle.json").read_text())["runtime"]
-    measured = runtime["batch_1_latency_us"]
-    faster = 1 if measured["1 thread"] <= measured["all threads"] else 0
-    assert runtime["intra_op_num_threads"] == faster and runtime["execution_mode"] == "sequential"
+    from pwconvert.runtime import POOL_MARGIN
+
+    recorded = json.loads((example_wrap.bundle / "bundle.json").read_text())
+    runtime, measured = recorded["runtime"], recorded["run"]["batch_1_latency_us"]
+    chosen = 0 if measured["1 thread"] > POOL_MARGIN * measured["all threads"] else 1  # the pool only when clearly faster
+    assert runtime["intra_op_num_threads"] == chosen and runtime["execution_mode"] == "sequential"
     meta = json.loads((bundle_copy / "bundle.json").read_text())
     meta["runtime"]["intra_op_num_threads"] = 2
     (bundle_copy / "bundle.json").write_text(json.dumps(meta))

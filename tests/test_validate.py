@@ -11,7 +11,7 @@ from conftest import EXAMPLE_AGENT
 from onnx import numpy_helper
 from typer.testing import CliRunner
 
-from pwconvert.bundle import file_hashes
+from pwconvert.bundle import file_hashes, integrity, meta_text
 from pwconvert.cli import app
 from pwconvert.validate import validate_bundle
 
@@ -22,11 +22,12 @@ def _failed(path: Path) -> dict[str, str]:
     return {c.name: c.measured for c in validate_bundle(path).checks if not c.passed}
 
 
-def _rehash(path: Path) -> None:
-    """What a careless tamperer does: update the hashes so that only the deeper checks can notice."""
-    meta = json.loads((path / "bundle.json").read_text())
+def _rehash(path: Path, meta: dict | None = None) -> None:
+    """What a thorough tamperer does: re-hash every file and re-seal bundle.json, so only the deeper checks can notice."""
+    meta = json.loads((path / "bundle.json").read_text()) if meta is None else meta
     meta["files"] = file_hashes(path)
-    (path / "bundle.json").write_text(json.dumps(meta))
+    meta["integrity"] = integrity(meta)
+    (path / "bundle.json").write_text(meta_text(meta))
 
 
 def test_the_example_bundle_passes_every_check(example_wrap) -> None:
@@ -86,6 +87,9 @@ def test_a_changed_weight_in_bundle_json_is_caught(bundle_copy: Path) -> None:
     meta = json.loads((bundle_copy / "bundle.json").read_text())
     meta["prototypes"][0]["weight"] = -1.0
     (bundle_copy / "bundle.json").write_text(json.dumps(meta))
+    failed = _failed(bundle_copy)
+    assert "bundle.json: content_sha256 differs" in failed["sha256"] and "not the text pwconvert wrote" in failed["sha256"]
+    _rehash(bundle_copy, meta)  # re-sealed: the graph's own metadata still disagrees
     failed = _failed(bundle_copy)
     assert set(failed) == {"metadata"} and "prototype_weights" in failed["metadata"]
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,13 @@ NATURE_CNN = ((8, 4), (4, 2), (3, 1))  # (kernel, stride) of NatureCNN's three c
 
 def read_zip(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
     """(data JSON, policy state dict, SB3 version) from the zip, touching no pickle."""
+    try:
+        return _read_zip(path)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as exc:
+        raise AgentError(f"{path}: the stable-baselines3 zip is damaged ({exc}). Save the model again with model.save().") from None
+
+
+def _read_zip(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
     with zipfile.ZipFile(path) as archive:
         names = set(archive.namelist())
         missing = {"data", "policy.pth"} - names

@@ -74,6 +74,8 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool) -> torch.nn.Modu
                 f"{path}: the pickle refers to code that cannot be imported here ({exc}). Put the module that defines "
                 "the agent's class on PYTHONPATH, or save the agent as TorchScript instead."
             ) from None
+        except Exception as exc:  # noqa: BLE001 - a damaged pickle raises UnpicklingError, EOFError, ValueError, ...
+            raise AgentError(f"{path}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from None
     if isinstance(obj, torch.nn.Module):
         return obj.eval()
     state = _state_dict_of(obj)
