@@ -118,7 +118,12 @@ def measure(agent_path: Path, bundle_path: Path) -> dict:
 
     bundle = Bundle.load(bundle_path)
     black_box = load_black_box(agent_path, AgentSpec(head=bundle.meta["source_agent"]["head"]), bundle.observation_space)
-    alone = black_box_graph(black_box, bundle.action_space).SerializeToString()
+    alone_model = black_box_graph(black_box, bundle.action_space)
+    if bundle.input_dtype == np.uint8:  # the same input as the bundle: the env's frames, cast inside the graph
+        from pwconvert.export import take_uint8
+
+        alone_model = take_uint8(alone_model)
+    alone = alone_model.SerializeToString()
     module = load_torchscript(agent_path) if agent_path.suffix == ".pt" else rebuild(agent_path, bundle.observation_space).actor
     discrete = bundle.action_space.discrete
     entry: dict[str, dict] = {}
@@ -130,7 +135,7 @@ def measure(agent_path: Path, bundle_path: Path) -> dict:
         for label, threads in (("chosen", chosen), ("one_thread", 1), ("ort_default_threads", 0)):
             ours = make_session(bundle_path / "model.onnx", {"intra_op_num_threads": threads})
             theirs = make_session(alone, {"intra_op_num_threads": threads})
-            ours_feed, theirs_feed = {"obs": obs.astype(input_dtype(ours))}, {"obs": obs.astype(np.float32)}
+            ours_feed, theirs_feed = {"obs": obs.astype(input_dtype(ours))}, {"obs": obs.astype(input_dtype(theirs))}
             row[f"bundle_onnx_{label}_us"] = 1e6 * per_call(lambda: ours.run(None, ours_feed))
             row[f"black_box_onnx_{label}_us"] = 1e6 * per_call(lambda: theirs.run(None, theirs_feed))
         row["bundle_runtime_act_us"] = 1e6 * per_call(lambda: bundle.act(obs))

@@ -6,8 +6,8 @@
 
 Wrapping a pixel example takes minutes (CarRacing renders ~150 frames/s), so this script takes the bundles
 `pwconvert wrap` wrote instead of wrapping them itself; latency does not depend on how well the heads were
-trained. Both graphs get the same frames (random pixels) under the same session settings; the black box alone is
-its encoder plus its own head (see bench_inference.black_box_graph), fed float32 as torch would be.
+trained. Both graphs get the same uint8 frames (random pixels) under the same session settings; the black box
+alone is its encoder plus its own head (see bench_inference.black_box_graph) with the same uint8 input and cast.
 """
 
 from __future__ import annotations

@@ -40,8 +40,15 @@ def _fail(exc: PWConvertError) -> NoReturn:
     raise typer.Exit(exc.exit_code)
 
 
+def _terminate(signum: int, frame: Any) -> NoReturn:
+    raise KeyboardInterrupt  # SIGTERM (a CI job cancelled, `kill`) cleans up as Ctrl-C does
+
+
 def _run(action: Callable[[], T]) -> T:
-    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C a line and exit 130."""
+    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C or SIGTERM a line and exit 130."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return action()
     except PWConvertError as exc:
