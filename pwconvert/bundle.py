@@ -98,9 +98,14 @@ def check_output(out_dir: Path, name: str, force: bool) -> Path:
 
 def remove_stale_staging(out_dir: Path, name: str) -> list[Path]:
     """Delete staging directories of `name` left by wraps that were killed (their process is gone); return them."""
+    return remove_leftovers(Path(out_dir), f".{name}.pwnet.")
+
+
+def remove_leftovers(folder: Path, prefix: str) -> list[Path]:
+    """Delete the directories `folder/PREFIX<pid>.*` whose process no longer exists (a SIGKILL skips all cleanup)."""
     removed = []
-    for path in Path(out_dir).glob(f".{name}.pwnet.*"):
-        pid = path.name[len(f".{name}.pwnet."):].split(".", 1)[0]
+    for path in folder.glob(f"{prefix}*"):
+        pid = path.name[len(prefix):].split(".", 1)[0]
         if path.is_dir() and pid.isdigit() and not alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
             removed.append(path)

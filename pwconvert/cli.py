@@ -44,18 +44,30 @@ def _terminate(signum: int, frame: Any) -> NoReturn:
     raise KeyboardInterrupt  # SIGTERM (a CI job cancelled, `kill`) cleans up as Ctrl-C does
 
 
-def _run(action: Callable[[], T]) -> T:
-    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C or SIGTERM a line and exit 130."""
+def entry() -> None:
+    """The `pwconvert` command: the app, with Ctrl-C or SIGTERM at any point (imports included) a line and exit 130."""
     import signal
 
     signal.signal(signal.SIGTERM, _terminate)
+    try:
+        app()
+    except KeyboardInterrupt:
+        _interrupted()
+
+
+def _run(action: Callable[[], T]) -> T:
+    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C a line and exit 130."""
     try:
         return action()
     except PWConvertError as exc:
         _fail(exc)
     except KeyboardInterrupt:
-        err.print("[bold red]interrupted:[/] stopped before finishing; nothing was written (an existing bundle is untouched).", markup=True, highlight=False)
-        raise typer.Exit(130) from None
+        _interrupted()
+
+
+def _interrupted() -> NoReturn:
+    err.print("[bold red]interrupted:[/] stopped before finishing; nothing was written (an existing bundle is untouched).", markup=True, highlight=False)
+    sys.exit(130)
 
 
 def _version(value: bool) -> None:
@@ -83,10 +95,13 @@ def wrap(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing NAME.pwnet/ (only once the new one is complete and validated).")] = False,
 ) -> None:
     """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
-    from pwconvert.wrap import wrap as run_wrap
 
-    result = _run(lambda: run_wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(),
-                                   vecnormalize=vecnormalize, force=force))
+    def run_wrap() -> Any:
+        from pwconvert.wrap import wrap  # torch and friends: seconds of importing, interruptible like the rest
+
+        return wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(), vecnormalize=vecnormalize, force=force)
+
+    result = _run(run_wrap)
     out.print(_wrap_table(result))
     out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
 

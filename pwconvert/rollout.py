@@ -90,16 +90,6 @@ STORE_PREFIX = "pwconvert-obs-"
 """Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
 
 
-def _remove_stale_stores() -> None:
-    """Delete observation stores left in the temporary directory by wraps that were killed (SIGKILL skips cleanup)."""
-    from pwconvert.bundle import alive
-
-    for path in Path(tempfile.gettempdir()).glob(f"{STORE_PREFIX}*"):
-        pid = path.name[len(STORE_PREFIX):].split(".", 1)[0]
-        if path.is_dir() and pid.isdigit() and not alive(int(pid)):
-            shutil.rmtree(path, ignore_errors=True)
-
-
 class _ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
@@ -113,7 +103,9 @@ class _ObsStore:
         if self.sample is None:
             self.sample = batch[0]
             if batch[0].size >= ON_DISK_ELEMENTS:
-                _remove_stale_stores()
+                from pwconvert.bundle import remove_leftovers
+
+                remove_leftovers(Path(tempfile.gettempdir()), STORE_PREFIX)  # stores of killed wraps
                 self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
                 self.file = open(self.folder / "obs.bin", "wb")
         if self.file is not None:

@@ -61,11 +61,14 @@ def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: floa
         session = make_session(model, {"intra_op_num_threads": threads})
         feed = {"obs": np.zeros((1, *obs_shape), input_dtype(session))}
         session.run(None, feed)
-        calls, started = 0, time.perf_counter()
-        while time.perf_counter() - started < seconds:
-            session.run(None, feed)
-            calls += 1
-        measured[threads] = (time.perf_counter() - started) / calls * 1e6
+        blocks = []
+        for _ in range(5):  # the fastest of 5 blocks: other work on the machine only ever adds time
+            calls, started = 0, time.perf_counter()
+            while time.perf_counter() - started < seconds / 5:
+                session.run(None, feed)
+                calls += 1
+            blocks.append((time.perf_counter() - started) / calls * 1e6)
+        measured[threads] = min(blocks)
     best = 0 if measured[1] > POOL_MARGIN * measured[0] else 1
     return {**SESSION_OPTIONS, "intra_op_num_threads": best}, {"1 thread": measured[1], "all threads": measured[0]}
 

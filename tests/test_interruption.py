@@ -28,7 +28,7 @@ KILL_AFTER = (0.3, 1.0, 1.8, 2.6, 3.4, 4.2, 5.0, 6.0)
 
 
 def _start(manifest: Path, out: Path, *extra: str) -> subprocess.Popen:
-    code = "import sys; from pwconvert.cli import app; sys.argv[0] = 'pwconvert'; app()"
+    code = "import sys; from pwconvert.cli import entry; sys.argv[0] = 'pwconvert'; entry()"  # what the console script runs
     return subprocess.Popen([sys.executable, "-c", code, "wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -57,8 +57,8 @@ def test_an_interrupted_wrap_never_leaves_a_partial_bundle(sig: signal.Signals, 
             tally.failed("interruptions")
         assert not partial, f"partial bundle after {sig.name} at {delay} s"
         assert not traceback, output
-        if sig == signal.SIGINT and not finished:  # before the command starts (imports) there is nothing to say
-            assert process.returncode == 130 and ("nothing was written" in output or not output.strip()), output
+        if sig == signal.SIGINT and not finished:  # click answers an interrupt while it parses the command line itself
+            assert (process.returncode == 130 and "nothing was written" in output) or (process.returncode == 1 and "Aborted" in output), output
         if finished:  # the wrap beat the signal: a complete bundle; start clean again
             assert validate_bundle(bundle).passed
             import shutil
@@ -113,6 +113,7 @@ def test_two_wraps_of_the_same_inputs_are_byte_identical(tmp_path: Path) -> None
     for meta in (meta_a, meta_b):  # the run section (creation time, timings) is all that may differ
         meta.pop("run")
         meta["integrity"].pop("run_sha256")
+    assert [k for k in meta_a if meta_a[k] != meta_b.get(k)] == []
     assert json.dumps(meta_a, indent=2) == json.dumps(meta_b, indent=2)
 
 
