@@ -25,6 +25,7 @@ from PIL import Image
 from safetensors.numpy import save_file
 
 from pwconvert.errors import BundleError
+from pwconvert.leftovers import remove_leftovers
 from pwconvert.runtime import sha256_file
 from pwconvert.schema_validation import schema_errors
 
@@ -99,28 +100,6 @@ def check_output(out_dir: Path, name: str, force: bool) -> Path:
 def remove_stale_staging(out_dir: Path, name: str) -> list[Path]:
     """Delete staging directories of `name` left by wraps that were killed (their process is gone); return them."""
     return remove_leftovers(Path(out_dir), f".{name}.pwnet.")
-
-
-def remove_leftovers(folder: Path, prefix: str) -> list[Path]:
-    """Delete the directories `folder/PREFIX<pid>.*` whose process no longer exists (a SIGKILL skips all cleanup)."""
-    removed = []
-    for path in folder.glob(f"{prefix}*"):
-        pid = path.name[len(prefix):].split(".", 1)[0]
-        if path.is_dir() and pid.isdigit() and not alive(int(pid)):
-            shutil.rmtree(path, ignore_errors=True)
-            removed.append(path)
-    return removed
-
-
-def alive(pid: int) -> bool:
-    """Whether a process with this id exists (a staging directory or observation store may still be in use)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path], None] | None = None, force: bool = False) -> Path:

@@ -53,6 +53,10 @@ def entry() -> None:
         app()
     except KeyboardInterrupt:
         _interrupted()
+    except ImportError as exc:
+        if _caused_by_interrupt(exc):
+            _interrupted()
+        raise
 
 
 def _run(action: Callable[[], T]) -> T:
@@ -63,6 +67,19 @@ def _run(action: Callable[[], T]) -> T:
         _fail(exc)
     except KeyboardInterrupt:
         _interrupted()
+    except ImportError as exc:
+        if _caused_by_interrupt(exc):
+            _interrupted()
+        raise
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Ctrl-C while a C extension initialises surfaces as "ImportError: initialization failed" chained to it."""
+    while exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _interrupted() -> NoReturn:

@@ -24,6 +24,7 @@ import numpy as np
 
 from pwconvert.envs import make_env
 from pwconvert.errors import EnvironmentSpecError
+from pwconvert.leftovers import remove_leftovers
 from pwconvert.manifest import EnvSpec
 from pwconvert.progress import Progress
 from pwconvert.spaces import ActionSpace
@@ -103,8 +104,6 @@ class _ObsStore:
         if self.sample is None:
             self.sample = batch[0]
             if batch[0].size >= ON_DISK_ELEMENTS:
-                from pwconvert.bundle import remove_leftovers
-
                 remove_leftovers(Path(tempfile.gettempdir()), STORE_PREFIX)  # stores of killed wraps
                 self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
                 self.file = open(self.folder / "obs.bin", "wb")

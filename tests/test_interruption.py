@@ -50,17 +50,18 @@ def test_an_interrupted_wrap_never_leaves_a_partial_bundle(sig: signal.Signals, 
         process.send_signal(sig)
         output, _ = process.communicate(timeout=120)
         finished = process.returncode == 0
-        tally.tried("interruptions" if not finished else "interruptions that came after the wrap finished")
-        partial = bundle.exists() and not finished
+        # killed after the bundle was swapped into place (while printing, exiting): complete, not partial
+        written = bundle.exists() and validate_bundle(bundle).passed
+        tally.tried("interruptions" if not (finished or written) else "interruptions that came after the bundle was written")
+        partial = bundle.exists() and not written
         traceback = "Traceback" in output
         if partial or traceback:
             tally.failed("interruptions")
         assert not partial, f"partial bundle after {sig.name} at {delay} s"
         assert not traceback, output
-        if sig == signal.SIGINT and not finished:  # click answers an interrupt while it parses the command line itself
+        if sig == signal.SIGINT and not (finished or written):  # click answers an interrupt while it parses the command line itself
             assert (process.returncode == 130 and "nothing was written" in output) or (process.returncode == 1 and "Aborted" in output), output
-        if finished:  # the wrap beat the signal: a complete bundle; start clean again
-            assert validate_bundle(bundle).passed
+        if written:  # the wrap beat the signal: a complete bundle; start clean again
             import shutil
 
             shutil.rmtree(bundle)
@@ -84,7 +85,7 @@ def test_an_existing_bundle_is_replaced_only_with_force_and_survives_interruptio
         time.sleep(delay)
         process.send_signal(sig)
         process.communicate(timeout=120)
-        tally.tried("interruptions" if process.returncode != 0 else "interruptions that came after the wrap finished")
+        tally.tried("interruptions" if process.returncode != 0 else "interruptions that came after the bundle was written")
         if process.returncode != 0 and (bundle / "bundle.json").read_text() != before:
             tally.failed("interruptions")
         if process.returncode == 0:
