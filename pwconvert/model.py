@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -21,6 +22,36 @@ from pwconvert.actions import ActionMap
 
 NORM_EPS = 1e-5  # InstanceNorm1d's default
 ACTIVATIONS = {"identity": lambda x: x, "tanh": torch.tanh, "sigmoid": torch.sigmoid, "relu": torch.relu}
+APPROXIMATION_SLACK = 1e-3
+"""Runtimes approximate tanh and sigmoid: onnxruntime 1.32's reach 1 + 2e-7 (tests/test_export.py measures it)."""
+ACTIVATION_RANGES = {
+    "identity": (-math.inf, math.inf),
+    "tanh": (-1.0 - APPROXIMATION_SLACK, 1.0 + APPROXIMATION_SLACK),
+    "sigmoid": (-APPROXIMATION_SLACK, 1.0 + APPROXIMATION_SLACK),
+    "relu": (0.0, math.inf),  # max(x, 0): exact in every runtime
+}
+"""Ranges the activations' float32 outputs stay within, in any runtime."""
+
+
+def needed_action_steps(activations: tuple[str, ...], actions: ActionMap) -> dict[str, bool]:
+    """Which of scale, offset, floor (max with low) and ceiling (min with high) can change a continuous action.
+
+    A step that cannot is left out of the exported graph (a small node costs about a microsecond at batch 1).
+    Float32 multiplication by a positive constant and addition of a constant are monotone, so an activation's range
+    mapped through the affine step in float32 bounds every output: where it lies within [low, high], clipping
+    changes nothing.
+    """
+    scale, offset = actions.scale.astype(np.float32), actions.offset.astype(np.float32)
+    ends = np.array([ACTIVATION_RANGES[kind] for kind in activations], np.float32).T  # (2, M)
+    with np.errstate(invalid="ignore", over="ignore"):
+        reach = offset + scale * ends  # float32 throughout, as the graph computes it
+    lower, upper = np.nanmin(reach, axis=0), np.nanmax(reach, axis=0)
+    return {
+        "scale": bool(np.any(scale != 1)),
+        "offset": bool(np.any(offset != 0)),
+        "floor": bool(np.any(~(lower >= actions.space.low))),
+        "ceiling": bool(np.any(~(upper <= actions.space.high))),
+    }
 
 
 class PrototypeHeads(nn.Module):
@@ -136,6 +167,7 @@ class ExportedPolicy(nn.Module):
         if not self.discrete:
             for name, value in (("low", actions.space.low), ("high", actions.space.high), ("offset", actions.offset), ("scale", actions.scale)):
                 self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+            self.needed = needed_action_steps(model.activations, actions)
         heads = model.heads
         count, latent, size = heads.w1.shape
         self.count, self.size = count, size
@@ -153,21 +185,33 @@ class ExportedPolicy(nn.Module):
                 self.register_buffer("shift", shift.unsqueeze(1).clone())  # (P, 1, D)
             self.register_buffer("weights_t", model.weights.T.contiguous().clone())  # (P, M)
 
-    def _act(self, values: torch.Tensor, activated: torch.Tensor | None = None) -> torch.Tensor:
+    def _act(self, values: torch.Tensor) -> torch.Tensor:
         if self.discrete:
             return torch.argmax(values, dim=-1) + self.start
-        activated = self.model.activate(values) if activated is None else activated
-        return torch.minimum(torch.maximum(self.offset + self.scale * activated, self.low), self.high)
+        return torch.minimum(torch.maximum(self.offset + self.scale * self.model.activate(values), self.low), self.high)
 
     def _activate_in_graph(self, values: torch.Tensor) -> torch.Tensor:
         """PWNet.activate with one node per distinct activation (a per-column stack exports as ~10 nodes)."""
         kinds = self.model.activations
-        if len(set(kinds)) == 1:
-            return ACTIVATIONS[kinds[0]](values)
-        out = values
-        for kind in sorted(set(kinds) - {"identity"}):
-            mask = torch.tensor([k == kind for k in kinds])
-            out = torch.where(mask, ACTIVATIONS[kind](values), out)
+        first, *others = sorted(set(kinds), key=lambda kind: (kind != "identity", kind))  # identity first: it costs no node
+        out = ACTIVATIONS[first](values)
+        for kind in others:
+            out = torch.where(torch.tensor([k == kind for k in kinds]), ACTIVATIONS[kind](values), out)
+        return out
+
+    def _act_in_graph(self, values: torch.Tensor) -> torch.Tensor:
+        """`_act` without the steps that cannot change the result here (see needed_action_steps)."""
+        if self.discrete:
+            return self._act(values)
+        out = self._activate_in_graph(values)
+        if self.needed["scale"]:
+            out = out * self.scale
+        if self.needed["offset"]:
+            out = out + self.offset
+        if self.needed["floor"]:
+            out = torch.maximum(out, self.low)
+        if self.needed["ceiling"]:
+            out = torch.minimum(out, self.high)
         return out
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -181,7 +225,7 @@ class ExportedPolicy(nn.Module):
             d2 = (u * u).sum(dim=-1).transpose(0, 1)  # (B, P)
         sims = torch.log((d2 + 1.0) / (d2 + self.model.eps))
         values = sims @ self.weights_t
-        return self._act(values, None if self.discrete else self._activate_in_graph(values)), values, sims
+        return self._act_in_graph(values), values, sims
 
     def reference(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The same outputs by PWNet's own computation."""

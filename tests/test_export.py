@@ -7,14 +7,14 @@ import numpy as np
 import onnx
 import pytest
 import torch
-from onnx import numpy_helper
+from onnx import helper, numpy_helper
 
 from pwconvert.actions import ActionMap
 from pwconvert.agents import load_black_box
 from pwconvert.errors import ExportError
 from pwconvert.export import LatentProbe, check_export, export_policy
 from pwconvert.manifest import AgentSpec
-from pwconvert.model import ExportedPolicy, PWNet
+from pwconvert.model import APPROXIMATION_SLACK, ExportedPolicy, PWNet
 from pwconvert.runtime import OUTPUTS, make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
@@ -72,3 +72,26 @@ def test_a_graph_that_differs_from_torch_is_refused(torchscript_agent: Path) -> 
     target.CopyFrom(numpy_helper.from_array(values, target.name))
     with pytest.raises(ExportError, match=r"does not reproduce the torch wrapper on 200 held-out states.*No bundle was written"):
         check_export(LatentProbe(model), black_box, policy, STATES)
+
+
+def test_exported_continuous_actions_never_leave_the_bounds(torchscript_agent: Path) -> None:
+    """W' large enough to saturate tanh and push relu past the ceiling: the graph's clip still holds every bound."""
+    space, activations = SPACES["box"]
+    black_box = load_black_box(torchscript_agent, AgentSpec(), OBS4)
+    torch.manual_seed(0)
+    net = PWNet(torch.as_tensor(black_box.latents(STATES[:3])), torch.tensor([[100.0, -100.0, 0.0], [0.0, 0.0, 100.0]]), activations, 6, 1e-5)
+    model = export_policy(black_box, ExportedPolicy(net, ActionMap(space)).eval(), {})
+    action, values, _ = make_session(model.SerializeToString()).run(None, {"obs": STATES})
+    assert np.abs(values).max() > 10  # saturated
+    assert np.all(action >= space.low) and np.all(action <= space.high)
+    assert np.isin(space.high, action).all()  # the ceiling was reached, so it was tested
+
+
+@pytest.mark.parametrize(("op", "low", "high"), [("Tanh", -1.0, 1.0), ("Sigmoid", 0.0, 1.0)])
+def test_onnxruntime_approximations_stay_within_the_slack_the_export_assumes(op: str, low: float, high: float) -> None:
+    graph = helper.make_graph([helper.make_node(op, ["x"], ["y"])], "g", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [None])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [None])])
+    session = make_session(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)]).SerializeToString())
+    x = np.concatenate([np.linspace(-60, 60, 1_000_001, dtype=np.float32), np.random.default_rng(0).uniform(-20, 20, 1_000_000).astype(np.float32)])
+    y = session.run(None, {"x": x})[0]
+    assert low - APPROXIMATION_SLACK < y.min() and y.max() < high + APPROXIMATION_SLACK

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from pwconvert.actions import ActionMap
-from pwconvert.model import ExportedPolicy, PWNet
+from pwconvert.model import ExportedPolicy, PWNet, needed_action_steps
 from pwconvert.spaces import ActionSpace
 
 
@@ -102,5 +102,27 @@ def test_export_layout_computes_the_same_function(limit: int, monkeypatch: pytes
     policy = ExportedPolicy(net, ActionMap(space, squash="tanh", rescale=True))
     assert policy.block_diagonal == (limit > 0)
     z = torch.randn(40, 8)
+    for fast, plain in zip(policy(z), policy.reference(z)):
+        torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("activations", "low", "high", "rescale", "needed"),
+    [
+        (("tanh", "relu", "relu"), [-1, 0, 0], [1, 1, 1], False, {"scale": False, "offset": False, "floor": True, "ceiling": True}),  # CarRacing
+        (("relu", "relu"), [0, 0], [1, 1], False, {"scale": False, "offset": False, "floor": False, "ceiling": True}),
+        (("tanh", "sigmoid"), [-2, -1], [2, 1.5], False, {"scale": False, "offset": False, "floor": False, "ceiling": False}),
+        (("sigmoid",), [0], [1], False, {"scale": False, "offset": False, "floor": True, "ceiling": True}),  # a runtime's sigmoid may pass 1
+        (("identity", "tanh"), [-2, -0.5], [2, 0.5], False, {"scale": False, "offset": False, "floor": True, "ceiling": True}),
+        (("tanh",), [-3], [5], True, {"scale": True, "offset": True, "floor": True, "ceiling": True}),  # SAC-style rescale onto [-3, 5]
+        (("relu",), [-2], [2], True, {"scale": True, "offset": False, "floor": False, "ceiling": True}),
+    ],
+)
+def test_the_graph_leaves_out_only_action_steps_that_cannot_change_the_action(activations, low, high, rescale, needed) -> None:
+    space = ActionSpace("box", len(low), low=np.array(low, np.float32), high=np.array(high, np.float32))
+    actions = ActionMap(space, rescale=rescale)
+    assert needed_action_steps(activations, actions) == needed
+    policy = ExportedPolicy(_net(p=4, activations=activations, m=len(low)), actions)
+    z = torch.randn(200, 8) * 50  # large latents: saturated activations, values far outside the bounds
     for fast, plain in zip(policy(z), policy.reference(z)):
         torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
