@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,31 +47,44 @@ def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = No
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
-POOL_MARGIN = 1.3
-"""onnxruntime's thread pool is chosen only when it is this much faster at batch 1: the choice is recorded in
-bundle.json, and two wraps of the same inputs must give the same bundle, which a coin-flip timing would not."""
+POOL_FLOOR_US = 50.0
+"""Graphs faster than this on one thread keep one thread (MLP policies take 5-20 us, where the pool's hand-offs
+cost more than they save); slower ones (CNNs: 100-250 us here) take the pool when it is POOL_MARGIN faster."""
+POOL_MARGIN = 1.1
+"""The choice is recorded in bundle.json, and two wraps of the same inputs must give the same bundle: both tests
+sit far from where timing noise on a shared machine (+-30% here) could flip them (CNN bundles measure 1.4-1.6x)."""
 
 
-def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.15) -> tuple[dict[str, Any], dict[str, float]]:
+def choose_threads(measured: dict[int, float]) -> int:
+    """1, or 0 for onnxruntime's pool, from batch-1 latencies keyed by thread setting."""
+    return 0 if measured[1] > POOL_FLOOR_US and measured[1] > POOL_MARGIN * measured[0] else 1
+
+
+def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.3) -> tuple[dict[str, Any], dict[str, float]]:
     """SESSION_OPTIONS with the thread count (1, or onnxruntime's pool) for this graph, and the batch-1 latencies (us).
 
-    One thread wins for small (MLP) graphs; the pool wins clearly for CNNs.
+    One thread wins for small (MLP) graphs; the pool wins clearly for CNNs (see choose_threads). Each session is
+    warmed up first (a pool's first calls are slower), and the two are timed in alternating blocks, so load that
+    comes and goes falls on both.
     """
-    measured = {}
-    for threads in (1, 0):
-        session = make_session(model, {"intra_op_num_threads": threads})
-        feed = {"obs": np.zeros((1, *obs_shape), input_dtype(session))}
-        session.run(None, feed)
-        blocks = []
-        for _ in range(5):  # the fastest of 5 blocks: other work on the machine only ever adds time
-            calls, started = 0, time.perf_counter()
-            while time.perf_counter() - started < seconds / 5:
-                session.run(None, feed)
-                calls += 1
-            blocks.append((time.perf_counter() - started) / calls * 1e6)
-        measured[threads] = min(blocks)
-    best = 0 if measured[1] > POOL_MARGIN * measured[0] else 1
-    return {**SESSION_OPTIONS, "intra_op_num_threads": best}, {"1 thread": measured[1], "all threads": measured[0]}
+    sessions = {threads: make_session(model, {"intra_op_num_threads": threads}) for threads in (1, 0)}
+    feed = {"obs": np.zeros((1, *obs_shape), input_dtype(sessions[1]))}
+
+    def block(session: ort.InferenceSession, length: float) -> float:
+        time.sleep(0.01)  # the pool's workers spin a while after a call; on 2 cores they would slow the other session
+        calls, started = 0, time.perf_counter()
+        while time.perf_counter() - started < length:
+            session.run(None, feed)
+            calls += 1
+        return (time.perf_counter() - started) / calls * 1e6
+
+    for session in sessions.values():
+        block(session, seconds / 6)
+    rounds, measured = 5, {threads: math.inf for threads in sessions}
+    for _ in range(rounds):  # the fastest block of each: other work on the machine only ever adds time
+        for threads, session in sessions.items():
+            measured[threads] = min(measured[threads], block(session, seconds / (3 * rounds)))
+    return {**SESSION_OPTIONS, "intra_op_num_threads": choose_threads(measured)}, {"1 thread": measured[1], "all threads": measured[0]}
 
 
 def input_dtype(session: ort.InferenceSession) -> np.dtype:
