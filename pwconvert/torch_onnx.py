@@ -35,8 +35,13 @@ def _quiet():
 
 
 def _finish(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Only the computation: the exporter annotates every node with its source file's absolute path and line, which
+    would leak the build machine's paths into a deployed graph and change its bytes with every edit of the code."""
     model.ir_version = IR_VERSION
     del model.metadata_props[:]
+    for node in [*model.graph.node, *(n for function in model.functions for n in function.node)]:
+        del node.metadata_props[:]
+        node.doc_string = ""
     return model
 
 

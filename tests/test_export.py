@@ -59,6 +59,11 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
         assert action.dtype == (np.int64 if kind == "discrete" else np.float32)
     # the latent prototypes are constants of the graph: no input but obs
     assert len(session.get_inputs()) == 1
+    # nothing of the build machine: the exporter's per-node source paths and line numbers are stripped
+    import pwconvert
+
+    assert not any(node.metadata_props for node in model.graph.node)
+    assert str(Path(pwconvert.__file__).parent).encode() not in path.read_bytes()
 
 
 def test_a_graph_that_differs_from_torch_is_refused(torchscript_agent: Path) -> None:
