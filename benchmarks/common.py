@@ -103,3 +103,34 @@ def example_data(name: str, agent: str) -> ExampleData:
         manifest, black_box, actions, data.extras["latents"], actions.normalized(data.actions), splits,
         black_box.latents(np.stack([p.state for p in prototypes])), weights,
     )
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Two callables timed in alternating short blocks: `ratio` is the median over rounds of b's block time over
+    the adjacent a block's, so load that drifts during the run (this is a shared VM) falls on both alike."""
+
+    a_us: float
+    b_us: float
+    ratio: float
+    ratio_iqr: tuple[float, float]
+
+
+def paired(fa: Callable[[], object], fb: Callable[[], object], rounds: int = 150, block_seconds: float = 0.02) -> Paired:
+    """Per-call microseconds of `fa` and `fb` (the fastest block of each) and the median paired ratio b / a.
+
+    Each block starts after a 10 ms pause: onnxruntime's pool workers spin for a while after a call, and on two
+    cores one session's spinning workers would slow the next block of the other.
+    """
+    calls = max(1, round(block_seconds / max(per_call(fa, min_seconds=0.05, warmup=20), per_call(fb, min_seconds=0.05, warmup=20))))
+    a, b = np.empty(rounds), np.empty(rounds)
+    for r in range(rounds):
+        order = ((a, fa), (b, fb)) if r % 2 == 0 else ((b, fb), (a, fa))  # neither always runs first
+        for times, fn in order:
+            time.sleep(0.01)
+            t = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            times[r] = (time.perf_counter() - t) / calls
+    ratios = b / a
+    return Paired(1e6 * float(a.min()), 1e6 * float(b.min()), float(np.median(ratios)), (float(np.quantile(ratios, 0.25)), float(np.quantile(ratios, 0.75))))

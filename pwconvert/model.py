@@ -36,7 +36,7 @@ ACTIVATION_RANGES = {
 def needed_action_steps(activations: tuple[str, ...], actions: ActionMap) -> dict[str, bool]:
     """Which of scale, offset, floor (max with low) and ceiling (min with high) can change a continuous action.
 
-    A step that cannot is left out of the exported graph (a small node costs about a microsecond at batch 1).
+    A step that cannot is left out of the exported graph (every node costs at least half a microsecond at batch 1).
     Float32 multiplication by a positive constant and addition of a constant are monotone, so an activation's range
     mapped through the affine step in float32 bounds every output: where it lies within [low, high], clipping
     changes nothing.

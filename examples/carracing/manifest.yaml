@@ -27,7 +27,9 @@ actions:
     prototypes:
       - {name: brake into a turn, weight: 1.0, state: {ideal: [0.0, 0.0, 1.0]}}
 training:
-  prototype_size: 50
+  # 32, not the paper's usual 50: at batch 1 the heads' cost is mostly reading their first layer's weights
+  # (latent x prototypes x size), and 32 keeps the bundle within 1.25x of the CNN alone (benchmarks/PIXELS.md)
+  prototype_size: 32
   epochs: 30
   seed: 0
 evaluation:
