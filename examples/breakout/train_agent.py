@@ -24,7 +24,7 @@ We tried Pong first (the paper's game, six actions): a RAM player that wins 21-0
 pixels off-centre, and a CNN imitating it to 95% accuracy still lost (-6.4 against the player's +17.0 after
 four DAgger rounds); Breakout forgives a paddle a few pixels off. That player also switches the paddle edge it
 hits after a count of returns, which the frames do not show; players that choose the edge from what the frames do
-show all lost (mean score difference over 4 games, the better of the two edge mappings: -3.5 choosing by the
+show lost on average (mean score difference over 4 games, the better of two edge mappings: -3.5 choosing by the
 ball's vertical direction, -6.25 by the opponent's position; -20.4 over 5 games for one that follows the ball's
 height without predicting it), so a CNN copying the frames had no winning teacher to copy.
 """
