@@ -44,17 +44,15 @@ def black_box_alone(black_box, bundle) -> bytes:
     return (take_uint8(model) if bundle.input_dtype == np.uint8 else model).SerializeToString()
 
 
-def sized_bundle(black_box, bundle_path: Path, size: int) -> bytes:
+def sized_bundle(black_box, bundle, size: int) -> bytes:
     """The bundle's graph with heads of `size` units, initialised as training starts them."""
     from safetensors.numpy import load_file
 
     from pwconvert.export import export_policy
     from pwconvert.model import ExportedPolicy, PWNet
-    from pwconvert.runtime import Bundle
 
-    bundle = Bundle.load(bundle_path)
     meta = bundle.meta
-    weights = torch.from_numpy(load_file(str(bundle_path / "weights.safetensors"))["weights"])
+    weights = torch.from_numpy(load_file(str(bundle.path / "weights.safetensors"))["weights"])
     activations = () if bundle.action_space.discrete else tuple(a.get("activation") or "identity" for a in meta["actions"])
     torch.manual_seed(0)
     latents = torch.from_numpy(black_box.latents(bench_inference.random_observations(bundle.observation_space, weights.shape[1])))
@@ -87,7 +85,7 @@ def measure(name: str, agent: str, bundle_path: Path) -> dict:
         obs = bench_inference.random_observations(bundle.observation_space, batch)
         entry[f"batch_{batch}"] = {label: compare(model, alone, obs, threads) for label, threads in (("chosen", chosen), ("one_thread", 1), ("pool", 0))}
     obs = bench_inference.random_observations(bundle.observation_space, 1)
-    entry["sweep_batch_1"] = {str(size): compare(sized_bundle(black_box, bundle_path, size), alone, obs, 1) for size in SWEEP_SIZES}
+    entry["sweep_batch_1"] = {str(size): compare(sized_bundle(black_box, bundle, size), alone, obs, 1) for size in SWEEP_SIZES}
     return entry
 
 
