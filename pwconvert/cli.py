@@ -18,6 +18,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from pwconvert import __version__
+from pwconvert.console import caused_by_interrupt, interrupted, note_written
 from pwconvert.errors import PWConvertError
 
 app = typer.Typer(
@@ -40,25 +41,6 @@ def _fail(exc: PWConvertError) -> NoReturn:
     raise typer.Exit(exc.exit_code)
 
 
-def _terminate(signum: int, frame: Any) -> NoReturn:
-    raise KeyboardInterrupt  # SIGTERM (a CI job cancelled, `kill`) cleans up as Ctrl-C does
-
-
-def entry() -> None:
-    """The `pwconvert` command: the app, with Ctrl-C or SIGTERM at any point (imports included) a line and exit 130."""
-    import signal
-
-    signal.signal(signal.SIGTERM, _terminate)
-    try:
-        app()
-    except KeyboardInterrupt:
-        _interrupted()
-    except ImportError as exc:
-        if _caused_by_interrupt(exc):
-            _interrupted()
-        raise
-
-
 def _run(action: Callable[[], T]) -> T:
     """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C a line and exit 130."""
     try:
@@ -66,25 +48,11 @@ def _run(action: Callable[[], T]) -> T:
     except PWConvertError as exc:
         _fail(exc)
     except KeyboardInterrupt:
-        _interrupted()
+        interrupted()
     except ImportError as exc:
-        if _caused_by_interrupt(exc):
-            _interrupted()
+        if caused_by_interrupt(exc):
+            interrupted()
         raise
-
-
-def _caused_by_interrupt(exc: BaseException) -> bool:
-    """Ctrl-C while a C extension initialises surfaces as "ImportError: initialization failed" chained to it."""
-    while exc is not None:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
-
-
-def _interrupted() -> NoReturn:
-    err.print("[bold red]interrupted:[/] stopped before finishing; nothing was written (an existing bundle is untouched).", markup=True, highlight=False)
-    sys.exit(130)
 
 
 def _version(value: bool) -> None:
@@ -119,6 +87,7 @@ def wrap(
         return wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=progress and sys.stderr.isatty(), vecnormalize=vecnormalize, force=force)
 
     result = _run(run_wrap)
+    note_written(result.bundle)
     out.print(_wrap_table(result))
     out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
 

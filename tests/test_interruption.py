@@ -28,7 +28,7 @@ KILL_AFTER = (0.3, 1.0, 1.8, 2.6, 3.4, 4.2, 5.0, 6.0)
 
 
 def _start(manifest: Path, out: Path, *extra: str) -> subprocess.Popen:
-    code = "import sys; from pwconvert.cli import entry; sys.argv[0] = 'pwconvert'; entry()"  # what the console script runs
+    code = "import sys; from pwconvert.console import entry; sys.argv[0] = 'pwconvert'; entry()"  # what the console script runs
     return subprocess.Popen([sys.executable, "-c", code, "wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

@@ -1,0 +1,81 @@
+"""The `pwconvert` console script: interrupt handling first, then the CLI (whose imports take a few tenths of a
+second, during which a Ctrl-C would otherwise end in a traceback)."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from typing import Any
+
+_state: dict[str, Any] = {"told": False, "written": None}
+
+
+def _importing(frame: Any) -> bool:
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """Ctrl-C and SIGTERM (a CI job cancelled, `kill`) raise KeyboardInterrupt, but never inside an import.
+
+    An interrupt that lands while an extension module initialises (torch, onnxruntime) can leave it half made:
+    the process then crashed (SIGSEGV, 1 in 60 interrupts between 0.2 and 2.5 s) or failed later. Such an
+    interrupt is retried every 20 ms (SIGALRM) until the import is done.
+    """
+    if _importing(frame) and hasattr(signal, "setitimer"):
+        signal.setitimer(signal.ITIMER_REAL, 0.02)
+        return
+    raise KeyboardInterrupt
+
+
+def note_written(path: object) -> None:
+    """A command's output is complete and in place: an interrupt from now on must not say nothing was written."""
+    _state["written"] = path
+
+
+def interrupted() -> None:
+    """One line and exit 130; plain writes, flushed, since this runs wherever the interrupt landed."""
+    _state["told"] = True
+    sys.stdout.flush()
+    if _state["written"] is not None:
+        sys.stderr.write(f"interrupted: {_state['written']} was already written and validated; only the summary was cut short.\n")
+    else:
+        sys.stderr.write("interrupted: stopped before finishing; nothing was written (an existing bundle is untouched).\n")
+    sys.stderr.flush()
+    sys.exit(130)
+
+
+def caused_by_interrupt(exc: BaseException | None) -> bool:
+    """Ctrl-C while a C extension initialises surfaces as "ImportError: initialization failed" chained to it
+    (where SIGALRM is missing, so the interrupt could not wait for the import)."""
+    while exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def entry() -> None:
+    """The `pwconvert` command: Ctrl-C or SIGTERM at any point, imports included, gives one line and exit 130."""
+    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGALRM", None)):
+        if sig is not None:
+            signal.signal(sig, _interrupt)
+    try:
+        from pwconvert.cli import app
+
+        app()
+    except KeyboardInterrupt:
+        interrupted()
+    except ImportError as exc:
+        if caused_by_interrupt(exc):
+            interrupted()
+        raise
+    except SystemExit as exc:
+        # Typer turns an interrupt outside a command's library call (parsing, printing the result) into a silent
+        # exit 130; the user still gets the line
+        if exc.code == 130 and not _state["told"]:
+            interrupted()
+        raise
