@@ -31,6 +31,15 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def _unraisable(unraisable: Any) -> None:
+    """An interrupt raised inside a finalizer called from C is printed and dropped by Python ("Exception ignored
+    in: ..."; seen once in 50 interrupted wraps, in jsonschema's rpds maps): raise it again 20 ms later instead."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and hasattr(signal, "setitimer"):
+        signal.setitimer(signal.ITIMER_REAL, 0.02)
+        return
+    sys.__unraisablehook__(unraisable)
+
+
 def note_written(path: object) -> None:
     """A command's output is complete and in place: an interrupt from now on must not say nothing was written."""
     _state["written"] = path
@@ -63,6 +72,7 @@ def entry() -> None:
     for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGALRM", None)):
         if sig is not None:
             signal.signal(sig, _interrupt)
+    sys.unraisablehook = _unraisable
     try:
         from pwconvert.cli import app
 

@@ -135,3 +135,20 @@ def test_the_runtime_refuses_observations_it_cannot_use(example_wrap) -> None:
         with pytest.raises(ValueError) as caught:
             bundle.act(obs)
         assert any(word in str(caught.value) for word in ("shape", "dtype", "NaN")), (label, caught.value)
+
+
+def test_an_interrupt_a_finalizer_swallowed_is_raised_again() -> None:
+    """Python prints and drops an exception raised in a finalizer; the console script raises the interrupt again."""
+    code = (
+        "import signal, sys, time\n"
+        "from pwconvert import console\n"
+        "signal.signal(signal.SIGALRM, console._interrupt); sys.unraisablehook = console._unraisable\n"
+        "class Finalized:\n"
+        "    def __del__(self): raise KeyboardInterrupt\n"
+        "try:\n"
+        "    Finalized(); time.sleep(2); print('lost')\n"
+        "except KeyboardInterrupt:\n"
+        "    print('raised again')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "raised again" and "Exception ignored" not in done.stderr, done.stdout + done.stderr
