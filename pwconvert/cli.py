@@ -18,7 +18,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from pwconvert import __version__
-from pwconvert.console import caused_by_interrupt, interrupted, note_written
+from pwconvert.console import note_written
 from pwconvert.errors import PWConvertError
 
 app = typer.Typer(
@@ -42,17 +42,11 @@ def _fail(exc: PWConvertError) -> NoReturn:
 
 
 def _run(action: Callable[[], T]) -> T:
-    """Call the library; a PWConvertError becomes a message and its exit code, Ctrl-C a line and exit 130."""
+    """Call the library; a PWConvertError becomes a message and its exit code (Ctrl-C: see pwconvert.console)."""
     try:
         return action()
     except PWConvertError as exc:
         _fail(exc)
-    except KeyboardInterrupt:
-        interrupted()
-    except ImportError as exc:
-        if caused_by_interrupt(exc):
-            interrupted()
-        raise
 
 
 def _version(value: bool) -> None:

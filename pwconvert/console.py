@@ -77,9 +77,7 @@ def entry() -> None:
         from pwconvert.cli import app
 
         app()
-    except KeyboardInterrupt:
-        interrupted()
-    except ImportError as exc:
+    except (KeyboardInterrupt, ImportError) as exc:
         if caused_by_interrupt(exc):
             interrupted()
         raise
