@@ -7,7 +7,8 @@ import signal
 import sys
 from typing import Any
 
-_state: dict[str, Any] = {"told": False, "written": None}
+_written: list[object] = []
+"""What a command has already written and validated, once it has (see note_written)."""
 
 
 def _importing(frame: Any) -> bool:
@@ -42,22 +43,21 @@ def _unraisable(unraisable: Any) -> None:
 
 def note_written(path: object) -> None:
     """A command's output is complete and in place: an interrupt from now on must not say nothing was written."""
-    _state["written"] = path
+    _written.append(path)
 
 
-def interrupted() -> None:
+def _interrupted() -> None:
     """One line and exit 130; plain writes, flushed, since this runs wherever the interrupt landed."""
-    _state["told"] = True
     sys.stdout.flush()
-    if _state["written"] is not None:
-        sys.stderr.write(f"interrupted: {_state['written']} was already written and validated; only the summary was cut short.\n")
+    if _written:
+        sys.stderr.write(f"interrupted: {_written[-1]} was already written and validated; only the summary was cut short.\n")
     else:
         sys.stderr.write("interrupted: stopped before finishing; nothing was written (an existing bundle is untouched).\n")
     sys.stderr.flush()
     sys.exit(130)
 
 
-def caused_by_interrupt(exc: BaseException | None) -> bool:
+def _caused_by_interrupt(exc: BaseException | None) -> bool:
     """Ctrl-C while a C extension initialises surfaces as "ImportError: initialization failed" chained to it
     (where SIGALRM is missing, so the interrupt could not wait for the import)."""
     while exc is not None:
@@ -77,13 +77,11 @@ def entry() -> None:
         from pwconvert.cli import app
 
         app()
-    except (KeyboardInterrupt, ImportError) as exc:
-        if caused_by_interrupt(exc):
-            interrupted()
+    except (KeyboardInterrupt, ImportError) as exc:  # an interrupt before Typer runs the command
+        if _caused_by_interrupt(exc):
+            _interrupted()
         raise
-    except SystemExit as exc:
-        # Typer turns an interrupt outside a command's library call (parsing, printing the result) into a silent
-        # exit 130; the user still gets the line
-        if exc.code == 130 and not _state["told"]:
-            interrupted()
+    except SystemExit as exc:  # Typer turns an interrupt while it runs a command into a silent exit 130
+        if exc.code == 130:
+            _interrupted()
         raise
