@@ -260,13 +260,14 @@ def inspect(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str | None, typer.Option(help="Gymnasium id the agent acts in: gives the spaces and checks the split on real states.")] = None,
     head: Annotated[str | None, typer.Option(help="Name of the final linear layer, if not detected.")] = None,
+    latent: Annotated[str | None, typer.Option(help="The layer whose output is the latent (agent.latent).")] = None,
     factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
 ) -> None:
-    """Show what pwconvert sees in a checkpoint: format, linear layers, head, latent size, spaces."""
+    """Show what pwconvert sees in a checkpoint: format, linear layers, latent candidates, the split, spaces."""
     from pwconvert.inspection import inspect_agent
 
-    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory))
+    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory, latent))
     table = Table(title=f"pwconvert inspect {agent}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")

@@ -21,6 +21,15 @@ class AgentError(PWConvertError):
     """The agent checkpoint cannot be loaded, trusted, or split into encoder and head."""
 
 
+class NoLinearHead(AgentError):
+    """The agent's output is not one final linear layer, and no agent.latent says where to split it."""
+
+    def __init__(self, message: str, suggestion: str | None) -> None:
+        super().__init__(message)
+        self.suggestion = suggestion
+        """The module whose output every path to the agent's output passes through, nearest the output, if any."""
+
+
 class EnvironmentSpecError(PWConvertError):
     """The gymnasium environment cannot be made or does not fit the agent."""
 

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from pwconvert.agents import load_black_box
-from pwconvert.agents.blackbox import layer_list
+from pwconvert.agents import load_or_suggest
+from pwconvert.agents.blackbox import candidate_list, layer_list
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.rollout import random_policy, run_episodes
@@ -17,24 +17,29 @@ from pwconvert.spaces import ObservationSpace
 PROBE_STATES = 256
 
 
-def inspect_agent(path: Path, env_id: str | None = None, head: str | None = None, trust: bool = False, factory: str | None = None) -> dict[str, Any]:
-    """Format, linear layers, detected head, latent size and spaces; the split is checked on states.
+def inspect_agent(
+    path: Path, env_id: str | None = None, head: str | None = None, trust: bool = False, factory: str | None = None, latent: str | None = None
+) -> dict[str, Any]:
+    """Format, linear layers, latent candidates, the split, latent size and spaces; the split is checked on states.
 
     With `env_id` the states are real (a random policy in the environment) and the spaces are the env's;
     without it they are drawn inside the observation space the checkpoint declares (or its input shape).
+    An agent whose output is not a final linear layer is shown split at the suggested agent.latent.
     """
-    spec = AgentSpec(head=head, factory=factory, base_dir=Path.cwd())
+    spec = AgentSpec(head=head, factory=factory, base_dir=Path.cwd(), latent=latent)
+    observation = None
     if env_id is not None:
         env_spec = EnvSpec(env_id)
         env = make_env(env_spec)
         observation, action_space = spaces_of(env, env_spec)
         env.close()
-        black_box = load_black_box(path, spec, observation, trust)
+    black_box, suggested = load_or_suggest(path, spec, observation, trust)
+    note = f"no final linear layer; shown split at the suggested agent.latent: {suggested} (put it in the manifest)" if suggested else None
+    if env_id is not None:
         states = run_episodes(env_spec, random_policy(action_space, 0), seed=0, steps=PROBE_STATES).obs
         where = f"random-policy states of {env_id}"
         spaces = {"observation space": _describe(observation), "action space": action_space.to_json()}
     else:
-        black_box = load_black_box(path, spec, None, trust)
         declared = black_box.observation_space
         shape = declared.shape if declared is not None else tuple(d.dim_value for d in black_box.encoder.graph.input[0].type.tensor_type.shape.dim[1:])
         states = _draw(declared, shape)
@@ -49,10 +54,11 @@ def inspect_agent(path: Path, env_id: str | None = None, head: str | None = None
         "sha256": black_box.sha256,
         **black_box.details,
         "linear layers": layer_list(black_box.layers),
-        "head (final linear layer)": f"{black_box.head.name} ({black_box.head.shape})",
+        "latent candidates (agent.latent)": candidate_list(black_box.split.candidates),
+        "split": note or (f"z = output of '{black_box.split.latent}' (agent.latent)" if black_box.head is None else f"z = input of the final linear layer '{black_box.head.name}' ({black_box.head.shape})"),
         "latent size": black_box.latent_size,
         **spaces,
-        "split check": f"head(f_enc(s)) reproduces the agent on {len(states)} {where} (max |diff| {diff:.2g})",
+        "split check": f"the split graph reproduces the agent on {len(states)} {where} (max |diff| {diff:.2g})",
     }
 
 

@@ -26,6 +26,9 @@ class AgentSpec:
     """auto | torch | torchscript | sb3 | onnx; auto detects the format from the file's content."""
     head: str | None = None
     """Module path of the final linear layer; found from the graph when None."""
+    latent: str | None = None
+    """The layer whose output is z (a module path; for ONNX agents a tensor or node name). With it the agent's output
+    may be any computation on z (dueling, several branches, quantiles): the wrapper imitates the agent's action."""
     factory: str | None = None
     """For a state dict: 'package.module:function' that builds the module the weights belong to."""
     base_dir: Path | None = None

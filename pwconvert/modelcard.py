@@ -123,7 +123,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "## Provenance",
         "",
         f"- black box: `{meta['source_agent']['file']}` ({meta['source_agent']['format']}), sha256 `{meta['source_agent']['sha256']}`, "
-        f"head layer `{meta['source_agent']['head']}`, latent size {meta['source_agent']['latent_size']}",
+        f"latent z = {meta['source_agent'].get('latent') or 'input of ' + str(meta['source_agent']['head'])}, latent size {meta['source_agent']['latent_size']}",
         f"- data: {meta['data']['episodes']} episodes, {meta['data']['states']} states, seed {meta['data']['seed']}; "
         f"split by {meta['data']['split']['unit']}",
         f"- training: {meta['training']['epochs']} epochs (best {meta['training']['best_epoch']}), batch {meta['training']['batch_size']}, "

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pwconvert.agents import load_black_box
+from pwconvert.agents import load_or_suggest
 from pwconvert.envs import make_env, spaces_of
 from pwconvert.manifest import AgentSpec, EnvSpec, default_name, parse_manifest
 
@@ -58,7 +58,7 @@ def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict
     env_spec = EnvSpec(env_id, kwargs or {})
     env = make_env(env_spec)
     observation, space = spaces_of(env, env_spec)
-    black_box = load_black_box(agent, AgentSpec(), observation, trust)
+    black_box, suggested = load_or_suggest(agent, AgentSpec(), observation, trust)
     actions, labels = _names(env, env_id, space.size, int(np.prod(observation.shape)) if len(observation.shape) == 1 else -1)
     env.close()
     entries = []
@@ -83,7 +83,7 @@ def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict
     manifest = {
         "pwconvert": 1,
         "name": default_name(env_id),
-        "agent": {"format": black_box.format, "head": black_box.head.name},
+        "agent": {"format": black_box.format, **({"head": black_box.head.name} if black_box.head is not None else {"latent": black_box.split.latent})},
         "env": {"id": env_id, **({"kwargs": kwargs} if kwargs else {}), **({"observation_labels": labels} if labels else {})},
         "data": {"episodes": 30, "seed": 0},
         "actions": entries,
@@ -91,6 +91,9 @@ def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict
     parse_manifest(manifest, Path("manifest.yaml"))  # what init writes, wrap must accept
     header = (
         f"# Starter pwconvert manifest for {agent.name} on {env_id}, written by `pwconvert init`.\n"
+        + (f"# The agent's output is not one final linear layer: z is taken from '{suggested}', the layer every path to\n"
+           "# its output passes through (`pwconvert inspect` lists the other candidates for agent.latent).\n" if suggested else "")
+        + 
         "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
         "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: class_mean}.\n"
     )

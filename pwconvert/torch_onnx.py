@@ -7,6 +7,7 @@ TorchScript exporter, at the same opset.
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import io
 import logging
@@ -34,15 +35,48 @@ def _quiet():
         logger.setLevel(level)
 
 
+_SCOPES = "pkg.torch.onnx.name_scopes"
+
+
 def _finish(model: onnx.ModelProto) -> onnx.ModelProto:
     """Only the computation: the exporter annotates every node with its source file's absolute path and line, which
-    would leak the build machine's paths into a deployed graph and change its bytes with every edit of the code."""
+    would leak the build machine's paths into a deployed graph and change its bytes with every edit of the code.
+
+    The module each node came from is kept in its name, as the TorchScript exporter writes it
+    (`/features/features.0/Gemm`), so that `agent.latent` can name a module whichever exporter ran.
+    """
     model.ir_version = IR_VERSION
     del model.metadata_props[:]
     for node in [*model.graph.node, *(n for function in model.functions for n in function.node)]:
+        scopes = next((entry.value for entry in node.metadata_props if entry.key == _SCOPES), None)
+        if scopes is not None:
+            node.name = "/" + "/".join([*_module_scopes(scopes), node.name])
         del node.metadata_props[:]
         node.doc_string = ""
     return model
+
+
+def _module_scopes(text: str) -> list[str]:
+    """`"['', 'features', 'features.0', 'linear']"` -> `['features', 'features.0']` (the last entry is the op's own)."""
+    try:
+        scopes = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return []
+    return [str(s) for s in scopes[1:-1] if s] if isinstance(scopes, list) else []
+
+
+def module_of(node_name: str) -> str:
+    """The module path a node came from, from its exported name ('' for the top-level module's own ops).
+
+    The TorchScript exporter names a scripted module's nodes by child names (`/features/0/Gemm`) and a traced or
+    dynamo-exported one's by full paths (`/features/features.0/Gemm`); both give `features.0`.
+    """
+    if not node_name.startswith("/"):
+        return ""
+    path = ""
+    for part in node_name.split("/")[1:-1]:
+        path = part if not path or part.startswith(path + ".") else f"{path}.{part}"
+    return path
 
 
 def export_module(

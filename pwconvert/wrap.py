@@ -231,7 +231,7 @@ def check_against_env(black_box: BlackBox, manifest: Manifest, observation: Obse
     check_spaces(black_box, observation, action_space, manifest.env.id)
     if black_box.output_size != action_space.size:
         raise AgentError(
-            f"{black_box.path}: the agent's final layer '{black_box.head.name}' has {black_box.output_size} outputs but "
+            f"{black_box.path}: the agent's output ({black_box.split.latent if black_box.head is None else black_box.head.name}) has {black_box.output_size} values but "
             f"{manifest.env.id} has {action_space.size} actions. Check env.id, or name the right layer in agent.head."
         )
     probe = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES)
@@ -368,7 +368,8 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "file": black_box.path.name,
             "format": black_box.format,
             "sha256": black_box.sha256,
-            "head": black_box.head.name,
+            "head": black_box.head.name if black_box.head is not None else None,
+            "latent": black_box.split.latent,
             "latent_size": black_box.latent_size,
             "split_check_max_abs_diff": run.split_diff,
             "details": black_box.details,

@@ -82,7 +82,7 @@ def test_split_reproduces_the_agent(kind: str, tmp_path: Path) -> None:
         expected_z = agent.body(torch.from_numpy(STATES)).numpy()
         expected_y = agent(torch.from_numpy(STATES)).numpy()
     np.testing.assert_allclose(bb.latents(STATES), expected_z, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(bb.head_outputs(bb.latents(STATES)), expected_y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(bb.outputs(STATES), expected_y, rtol=1e-5, atol=1e-6)
     assert bb.verify_split(STATES, "test states") < 1e-5
 
 

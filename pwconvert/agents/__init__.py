@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 from pwconvert.agents.blackbox import BlackBox, check_observation, check_spaces
 from pwconvert.agents.onnx_graph import LinearLayer
-from pwconvert.errors import AgentError
+from pwconvert.errors import AgentError, NoLinearHead
 from pwconvert.manifest import AgentSpec
 from pwconvert.spaces import ObservationSpace
 
-__all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box"]
+__all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box", "load_or_suggest"]
 
 SUPPORTED = ("torchscript", "torch", "sb3", "onnx")
 _PICKLE_PROTOCOL_MARK = b"\x80"
@@ -86,3 +87,14 @@ def load_black_box(
     from pwconvert.agents.torch_agents import load_torch_black_box
 
     return load_torch_black_box(path, found, spec, observation, trust)
+
+
+def load_or_suggest(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False) -> tuple[BlackBox, str | None]:
+    """For `inspect` and `init`: the black box as `spec` says, or, when it has no final linear layer and names
+    neither agent.head nor agent.latent, split at the suggested latent (returned, for the user to confirm)."""
+    try:
+        return load_black_box(path, spec, observation, trust), None
+    except NoLinearHead as exc:
+        if exc.suggestion is None or spec.head is not None or spec.latent is not None:
+            raise
+        return load_black_box(path, replace(spec, latent=exc.suggestion), observation, trust), exc.suggestion

@@ -1,7 +1,9 @@
-"""The one interface every checkpoint format is loaded into: encoder, head, and the agent's own output.
+"""The one interface every checkpoint format is loaded into: encoder, the rest of the agent, and its own output.
 
 The encoder is an ONNX graph (obs -> z) whatever the source format, so latents are computed with onnxruntime
-during collection and the same subgraph is reused, unchanged, in the exported bundle.
+during collection and the same subgraph is reused, unchanged, in the exported bundle. The wrapper imitates the
+agent's action, so what the agent does after z (one linear layer by default; any computation with
+`agent.latent`) only has to run, as part of the agent's own graph, to label states.
 """
 
 from __future__ import annotations
@@ -14,33 +16,59 @@ import numpy as np
 import onnx
 
 from pwconvert.actions import ActionMap
-from pwconvert.agents.onnx_graph import LATENT, LinearLayer, extract_encoder, final_linear, linear_layers, producer_of
-from pwconvert.errors import AgentError, EnvironmentSpecError
+from pwconvert.agents.onnx_graph import (
+    LATENT,
+    LatentCandidate,
+    LinearLayer,
+    expose_latent,
+    extract_encoder,
+    final_linear,
+    find_latent,
+    latent_candidates,
+    linear_layers,
+    producer_of,
+    suggest_latent,
+)
+from pwconvert.errors import AgentError, EnvironmentSpecError, NoLinearHead
 from pwconvert.runtime import make_session, run_chunked
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 HEAD_OUTPUT = "pwconvert_head_output"
-# Split check: head(f_enc(s)) against the agent's own output on real states.
+# Split check: the split graph's output against the agent's own forward pass on real states.
 SPLIT_RTOL = 1e-4
 SPLIT_ATOL = 1e-4
 
 
+@dataclass(frozen=True)
+class Split:
+    """Where an agent's graph is cut: z is `latent`'s output; `graph` is the whole agent with z exposed."""
+
+    encoder: onnx.ModelProto
+    """obs (float32, [batch, *obs_shape]) -> z (float32, [batch, L])."""
+    graph: onnx.ModelProto
+    """obs -> (z, the agent's output): one onnxruntime call labels a state and gives its latent."""
+    latent: str
+    """What z is: the input of the head layer, or the output of the module (tensor) named in agent.latent."""
+    head: LinearLayer | None
+    """The final linear layer, when the agent is split as `W z + b`; None when split at agent.latent."""
+    layers: list[LinearLayer]
+    """Every linear layer found, for messages and `inspect`."""
+    candidates: list[LatentCandidate]
+    """Every module whose output could be z, for messages and `inspect`."""
+
+
 @dataclass
 class BlackBox:
-    """A trained agent split as `pi(s) = W f_enc(s) + b`."""
+    """A trained agent split into an encoder `f_enc(s) = z` and the rest of its computation."""
 
     format: str
     path: Path
     sha256: str
-    encoder: onnx.ModelProto
-    """obs (float32, [batch, *obs_shape]) -> z (float32, [batch, L])."""
-    head: LinearLayer
-    layers: list[LinearLayer]
-    """Every linear layer found, for messages and `inspect`."""
+    split: Split
     reference: Callable[[np.ndarray], np.ndarray]
     """The agent's own forward pass (obs batch -> output), used only to check the split."""
     squash: str = "identity"
-    """What the agent applies to its head output before acting (SB3 SAC/TD3: tanh)."""
+    """What the agent applies to its output before acting (SB3 SAC/TD3: tanh)."""
     rescale: bool = False
     """Whether the agent maps [-1, 1] onto the action bounds (SB3 SAC/TD3)."""
     observation_space: ObservationSpace | None = None
@@ -50,39 +78,53 @@ class BlackBox:
     details: dict[str, str] = field(default_factory=dict)
     """Format-specific facts for `inspect` (algorithm, policy, preprocessing)."""
     _session: object = field(default=None, repr=False)
+    _sizes: tuple[int, int] | None = field(default=None, repr=False)
+
+    @property
+    def encoder(self) -> onnx.ModelProto:
+        return self.split.encoder
+
+    @property
+    def head(self) -> LinearLayer | None:
+        return self.split.head
+
+    @property
+    def layers(self) -> list[LinearLayer]:
+        return self.split.layers
 
     @property
     def latent_size(self) -> int:
-        return int(self.head.weight.shape[1])
+        return self._probe_sizes()[0]
 
     @property
     def output_size(self) -> int:
-        return int(self.head.weight.shape[0])
+        return self._probe_sizes()[1]
+
+    def _probe_sizes(self) -> tuple[int, int]:
+        """(latent size, output size), from one run of the graph on zero observations."""
+        if self._sizes is None:
+            dims = self.encoder.graph.input[0].type.tensor_type.shape.dim[1:]
+            shape = self.observation_space.shape if self.observation_space is not None else tuple(d.dim_value or 1 for d in dims)
+            z, y = self._run(np.zeros((2, *shape), np.float32), [LATENT, HEAD_OUTPUT])
+            self._sizes = (int(z.shape[1]), int(np.prod(y.shape[1:])))
+        return self._sizes
 
     def _run(self, obs: np.ndarray, outputs: list[str]) -> list[np.ndarray]:
-        """The encoder with the head appended (outputs z and W z + b), in one onnxruntime call."""
+        """The agent's graph (z and its output) in one onnxruntime call."""
         if self._session is None:
-            graph = onnx.ModelProto()
-            graph.CopyFrom(self.encoder)
-            graph.graph.initializer.extend([
-                onnx.numpy_helper.from_array(self.head.weight, "pwconvert_head_weight"),
-                onnx.numpy_helper.from_array(self.head.bias, "pwconvert_head_bias"),
-            ])
-            graph.graph.node.append(onnx.helper.make_node("Gemm", [LATENT, "pwconvert_head_weight", "pwconvert_head_bias"], [HEAD_OUTPUT], transB=1))
-            graph.graph.output.append(onnx.helper.make_tensor_value_info(HEAD_OUTPUT, onnx.TensorProto.FLOAT, ["batch", self.output_size]))
-            self._session = make_session(graph.SerializeToString())
+            self._session = make_session(self.split.graph.SerializeToString())
         return run_chunked(self._session, outputs, obs)
 
     def latents(self, obs: np.ndarray) -> np.ndarray:
         """z = f_enc(obs) for a batch, with onnxruntime."""
         return self._run(obs, [LATENT])[0]
 
-    def head_outputs(self, z: np.ndarray) -> np.ndarray:
-        """W z + b: the black box's output from its latent."""
-        return z @ self.head.weight.T + self.head.bias
+    def outputs(self, obs: np.ndarray) -> np.ndarray:
+        """The agent's own output (logits, Q-values, action means) for a batch."""
+        return self._run(obs, [HEAD_OUTPUT])[0]
 
     def action_map(self, space: ActionSpace) -> ActionMap:
-        """How this agent turns head outputs into actions of `space`."""
+        """How this agent turns its outputs into actions of `space`."""
         return ActionMap(space, self.squash, self.rescale)
 
     def act(self, obs: np.ndarray, actions: ActionMap) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -91,28 +133,23 @@ class BlackBox:
         return actions.black_box_actions(y), {"latents": z, "outputs": y}
 
     def verify_split(self, obs: np.ndarray, where: str) -> float:
-        """Check on real states that head(f_enc(s)) equals the agent's output; return the max difference."""
+        """Check on real states that the split graph gives the agent's own output; return the max difference."""
         expected = np.asarray(self.reference(obs), dtype=np.float32)
-        got = self._run(obs, [HEAD_OUTPUT])[0]
+        got = self.outputs(obs)
+        what = f"its final linear layer '{self.head.name}'" if self.head is not None else f"the graph split at agent.latent '{self.split.latent}'"
         if expected.shape != got.shape:
-            raise AgentError(
-                f"{self.path}: the agent outputs shape {tuple(expected.shape)} but its final linear layer "
-                f"'{self.head.name}' gives {tuple(got.shape)}. {self.candidates_text()}"
-            )
+            raise AgentError(f"{self.path}: the agent outputs shape {tuple(expected.shape)} but {what} gives {tuple(got.shape)}. {self.candidates_text()}")
         diff = float(np.max(np.abs(expected - got))) if expected.size else 0.0
         if not np.allclose(got, expected, rtol=SPLIT_RTOL, atol=SPLIT_ATOL):
+            cause = f"so '{self.head.name}' is not the layer that produces the output" if self.head is not None else "so the exported graph is not the agent's computation"
             raise AgentError(
-                f"{self.path}: head(f_enc(s)) does not reproduce the agent's output on {len(obs)} real states of "
-                f"{where} (max |difference| {diff:.3g}, tolerance {SPLIT_ATOL:g} + {SPLIT_RTOL:g}*|output|), so "
-                f"'{self.head.name}' is not the layer that produces the output. {self.candidates_text()}"
+                f"{self.path}: {what} does not reproduce the agent's output on {len(obs)} real states of {where} (max "
+                f"|difference| {diff:.3g}, tolerance {SPLIT_ATOL:g} + {SPLIT_RTOL:g}*|output|), {cause}. {self.candidates_text()}"
             )
         return diff
 
     def candidates_text(self) -> str:
-        return (
-            f"Linear layers found: {layer_list(self.layers)}. Name the final one in the manifest as agent.head, and make sure the "
-            "agent's forward returns that layer's output unchanged (no softmax, tanh or scaling after it)."
-        )
+        return candidates_text(self.split.layers, self.split.candidates)
 
 
 def layer_list(layers: list[LinearLayer]) -> str:
@@ -120,26 +157,65 @@ def layer_list(layers: list[LinearLayer]) -> str:
     return ", ".join(f"'{layer.name}' ({layer.shape})" for layer in layers) or "none"
 
 
-def split_graph(model: onnx.ModelProto, head_name: str | None, path: Path) -> tuple[onnx.ModelProto, LinearLayer, list[LinearLayer]]:
-    """Find the final linear layer (checking it against the manifest's agent.head) and cut out the encoder."""
+def candidate_list(candidates: list[LatentCandidate]) -> str:
+    """`'features' (64), 'features.0' (64)`, for messages."""
+    return ", ".join(c.describe() for c in candidates) or "none"
+
+
+def candidates_text(layers: list[LinearLayer], candidates: list[LatentCandidate]) -> str:
+    return (
+        f"Linear layers found: {layer_list(layers)}. Layers whose output can be the latent: {candidate_list(candidates)}. "
+        "Name the final linear layer as agent.head, or name the layer whose output is the latent as agent.latent "
+        "(pwconvert then imitates the agent's action whatever it computes after that layer)."
+    )
+
+
+def split_agent(model: onnx.ModelProto, head_name: str | None, latent_name: str | None, path: Path) -> Split:
+    """Cut the agent's graph at agent.latent, or at its final linear layer (checked against agent.head)."""
     layers = linear_layers(model)
+    candidates = latent_candidates(model)
+    if latent_name is not None:
+        if head_name is not None:
+            raise AgentError(f"{path}: the manifest gives both agent.head ('{head_name}') and agent.latent ('{latent_name}'); give one: agent.latent for any agent, agent.head for one whose output is a final linear layer.")
+        tensor = find_latent(model, latent_name)
+        if tensor is None:
+            raise AgentError(f"{path}: agent.latent is '{latent_name}', which is not a layer of this agent. Layers whose output can be the latent: {candidate_list(candidates)}. Set agent.latent to one of them.")
+        if tensor == model.graph.output[0].name:
+            raise AgentError(f"{path}: agent.latent '{latent_name}' is the agent's output itself; name a layer before it, whose output the agent turns into its action. Candidates: {candidate_list(candidates)}.")
+        return Split(extract_encoder(model, tensor), expose_latent(model, tensor, HEAD_OUTPUT), latent_name, None, layers, candidates)
     head = final_linear(model, layers)
-    found = layer_list(layers)
     if head is None:
         op, node = producer_of(model, model.graph.output[0].name)
-        raise AgentError(
+        suggestion = suggest_latent(model, candidates, layers)
+        hint = f" The layer every path to the output passes through is '{suggestion.name}': try agent.latent: {suggestion.name}." if suggestion else ""
+        raise NoLinearHead(
             f"{path}: the agent's output is produced by a {op} operation ('{node}'), not by a linear layer, so it "
-            f"cannot be split as W f_enc(s) + b. Linear layers found: {found}. Make the agent's forward return the "
-            "final nn.Linear's output (apply softmax, tanh or scaling outside the module)."
+            f"cannot be split as W f_enc(s) + b on its own. {candidates_text(layers, candidates)}{hint}",
+            suggestion.name if suggestion else None,
         )
     if head_name is not None and head_name != head.name:
         known = {layer.name for layer in layers}
         what = "is a linear layer but not the final one" if head_name in known else "is not a linear layer of this agent"
         raise AgentError(
             f"{path}: agent.head is '{head_name}', which {what}; the agent's output comes from '{head.name}' "
-            f"({head.shape}). Linear layers found: {found}. Set agent.head to '{head.name}' or leave it null."
+            f"({head.shape}). Linear layers found: {layer_list(layers)}. Set agent.head to '{head.name}' or leave it null, "
+            "or name the layer whose output is the latent as agent.latent."
         )
-    return extract_encoder(model, head.input), head, layers
+    encoder = extract_encoder(model, head.input)
+    return Split(encoder, _with_head(encoder, head), f"input of '{head.name}'", head, layers, candidates)
+
+
+def _with_head(encoder: onnx.ModelProto, head: LinearLayer) -> onnx.ModelProto:
+    """The encoder with the head appended: obs -> (z, W z + b)."""
+    graph = onnx.ModelProto()
+    graph.CopyFrom(encoder)
+    graph.graph.initializer.extend([
+        onnx.numpy_helper.from_array(head.weight, "pwconvert_head_weight"),
+        onnx.numpy_helper.from_array(head.bias, "pwconvert_head_bias"),
+    ])
+    graph.graph.node.append(onnx.helper.make_node("Gemm", [LATENT, "pwconvert_head_weight", "pwconvert_head_bias"], [HEAD_OUTPUT], transB=1))
+    graph.graph.output.append(onnx.helper.make_tensor_value_info(HEAD_OUTPUT, onnx.TensorProto.FLOAT, ["batch", int(head.weight.shape[0])]))
+    return graph
 
 
 def check_observation(declared: ObservationSpace, observation: ObservationSpace, path: Path, env_id: str) -> None:

@@ -1,4 +1,4 @@
-"""ONNX black boxes: the graph is split at its final linear layer and its encoder subgraph reused as it is.
+"""ONNX black boxes: the graph is split at its final linear layer (or agent.latent) and its encoder reused as it is.
 
 The graph's single input is renamed `obs` (the bundle's contract), its opset raised to pwconvert's when older,
 and its batch axis made dynamic; the full graph, run by onnxruntime, is the reference the split is checked on.
@@ -12,7 +12,7 @@ import numpy as np
 import onnx
 from onnx import version_converter
 
-from pwconvert.agents.blackbox import BlackBox, split_graph
+from pwconvert.agents.blackbox import BlackBox, split_agent
 from pwconvert.agents.onnx_graph import rename_tensor
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
@@ -68,5 +68,5 @@ def load_onnx(path: Path, spec: AgentSpec, observation: ObservationSpace | None)
             raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from None
 
     reference(np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32))
-    encoder, head, layers = split_graph(model, spec.head, path)
-    return BlackBox("onnx", path, sha256_file(path), encoder, head, layers, reference, details={"opset": str(OPSET)})
+    split = split_agent(model, spec.head, spec.latent, path)
+    return BlackBox("onnx", path, sha256_file(path), split, reference, details={"opset": str(OPSET)})

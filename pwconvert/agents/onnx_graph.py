@@ -1,8 +1,10 @@
-"""Split an agent's ONNX graph at its final linear layer: `pi(s) = W f_enc(s) + b`.
+"""Split an agent's ONNX graph into an encoder (obs -> z) and the rest, which turns z into the agent's output.
 
-Every checkpoint format is first turned into one ONNX graph (obs -> output); this module finds the linear
-layers in it (Gemm, or MatMul with a constant weight and an optional Add of a constant bias), checks that the
-graph's output is produced by one of them, and cuts out the encoder subgraph (obs -> z).
+Every checkpoint format is first turned into one ONNX graph (obs -> output). By default the split is at the final
+linear layer, `pi(s) = W f_enc(s) + b`: this module finds the linear layers (Gemm, or MatMul with a constant weight
+and an optional Add of a constant bias) and checks that the graph's output is produced by one of them. With
+`agent.latent` the split is at any module's (or, in an ONNX agent, any tensor's) output, and whatever the agent
+computes after it (a dueling combination, several branches, quantiles) stays the agent's own.
 """
 
 from __future__ import annotations
@@ -102,8 +104,113 @@ def final_linear(model: onnx.ModelProto, layers: list[LinearLayer] | None = None
     return next((layer for layer in (layers if layers is not None else linear_layers(model)) if layer.output == output), None)
 
 
+@dataclass(frozen=True)
+class LatentCandidate:
+    """A module (or tensor) whose single output could be the latent z."""
+
+    name: str
+    tensor: str
+    shape: tuple[int | str, ...]
+    """Per state, without the batch axis; a multi-axis output is flattened into z."""
+
+    def describe(self) -> str:
+        return f"'{self.name}' ({' x '.join(map(str, self.shape)) or 'scalar'})"
+
+
+def _consumers(model: onnx.ModelProto) -> dict[str, list[onnx.NodeProto]]:
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    return consumers
+
+
+def latent_candidates(model: onnx.ModelProto) -> list[LatentCandidate]:
+    """Every module of the agent with exactly one output tensor, in graph order (module paths from node names)."""
+    from pwconvert.torch_onnx import module_of
+
+    inferred = onnx.shape_inference.infer_shapes(model)
+    consumers = _consumers(model)
+    graph_outputs = {o.name for o in model.graph.output}
+    inside = lambda module, node: module_of(node.name) == module or module_of(node.name).startswith(module + ".")  # noqa: E731
+    leaving: dict[str, list[str]] = {}
+    for node in model.graph.node:
+        path = module_of(node.name)
+        prefixes = [".".join(path.split(".")[: k + 1]) for k in range(len(path.split(".")))] if path else []
+        for module in prefixes:
+            for tensor in node.output:
+                outside = any(not inside(module, user) for user in consumers.get(tensor, []))
+                if (outside or tensor in graph_outputs) and tensor not in leaving.setdefault(module, []):
+                    leaving[module].append(tensor)
+    found = []
+    for module, tensors in leaving.items():
+        if len(tensors) == 1:
+            dims = _dims(inferred, tensors[0])
+            found.append(LatentCandidate(module, tensors[0], tuple(d.dim_param or d.dim_value for d in dims[1:])))
+    return found
+
+
+def suggest_latent(model: onnx.ModelProto, candidates: list[LatentCandidate], layers: list[LinearLayer]) -> LatentCandidate | None:
+    """The candidate nearest the output that a linear layer reads and every path to the output passes through.
+
+    That layer's output holds everything the agent decides from (a dueling net's shared features, what a softmax
+    policy's logits are computed from); the shortest module name wins among those giving the same tensor.
+    """
+    read_by_linear = {layer.input for layer in layers}
+    producers = {o: n for n in model.graph.node for o in n.output}
+    output = model.graph.output[0].name
+    order = {o: k for k, n in enumerate(model.graph.node) for o in n.output}
+
+    def dominates(tensor: str) -> bool:
+        seen, stack = set(), [output]
+        while stack:
+            name = stack.pop()
+            if name == tensor or name in seen:
+                continue
+            seen.add(name)
+            node = producers.get(name)
+            if node is None:
+                if any(name == i.name for i in model.graph.input):
+                    return False  # reached the observation without passing `tensor`
+                continue
+            stack.extend(node.input)
+        return True
+
+    usable = [c for c in candidates if c.tensor in read_by_linear and c.tensor in order and dominates(c.tensor)]
+    return max(usable, key=lambda c: (order[c.tensor], -len(c.name)), default=None)
+
+
+def find_latent(model: onnx.ModelProto, name: str) -> str | None:
+    """The tensor `agent.latent` names: a module's single output, or (ONNX agents) a tensor or node name."""
+    for candidate in latent_candidates(model):
+        if candidate.name == name:
+            return candidate.tensor
+    for node in model.graph.node:
+        if name in node.output:
+            return name
+        if node.name == name and len(node.output) == 1:
+            return node.output[0]
+    return None
+
+
+def expose_latent(model: onnx.ModelProto, latent: str, output: str) -> onnx.ModelProto:
+    """The whole agent with two outputs: `z` (tensor `latent`, flattened per state) and `output` (its own output)."""
+    graph = onnx.ModelProto()
+    graph.CopyFrom(model)
+    del graph.graph.value_info[:]
+    original = graph.graph.output[0].name
+    if LATENT in {t for node in graph.graph.node for t in node.output} | {i.name for i in graph.graph.input}:
+        rename_tensor(graph.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
+        latent, original = (("pwconvert_internal_z" if name == LATENT else name) for name in (latent, original))
+    graph.graph.node.append(helper.make_node("Flatten", [latent], [LATENT], name="pwconvert_latent", axis=1))
+    graph.graph.node.append(helper.make_node("Identity", [original], [output], name="pwconvert_output"))
+    del graph.graph.output[:]
+    graph.graph.output.extend([helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None) for name in (LATENT, output)])
+    return graph
+
+
 def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
-    """The subgraph from the observation input to `latent`, with its single output renamed `z`."""
+    """The subgraph from the observation input to `latent`, with its single output renamed `z` (flattened per state)."""
     inputs = [i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
     inferred = onnx.shape_inference.infer_shapes(model)
     if latent in inputs:  # the agent is a single linear layer: the latent is the observation itself
@@ -115,12 +222,18 @@ def extract_encoder(model: onnx.ModelProto, latent: str) -> onnx.ModelProto:
         del sub.graph.value_info[:]
     else:
         sub = onnx.utils.Extractor(inferred).extract_model(inputs, [latent])
-    if latent != LATENT:
-        rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
-        sub.graph.node.append(helper.make_node("Identity", [latent], [LATENT], name="pwconvert_latent"))
     dims = [d.dim_param or d.dim_value for d in _dims(inferred, latent)]
+    flatten = len(dims) > 2  # a convolutional latent (B, C, H, W) becomes (B, C*H*W)
+    if latent != LATENT or flatten:
+        rename_tensor(sub.graph, LATENT, "pwconvert_internal_z")  # keep the name `z` free for the latent
+        latent = "pwconvert_internal_z" if latent == LATENT else latent
+        op, attrs = ("Flatten", {"axis": 1}) if flatten else ("Identity", {})
+        sub.graph.node.append(helper.make_node(op, [latent], [LATENT], name="pwconvert_latent", **attrs))
+    per_state = dims[1:]
+    if flatten:
+        per_state = [int(np.prod(per_state))] if all(isinstance(d, int) and d > 0 for d in per_state) else ["latent"]
     del sub.graph.output[:]
-    sub.graph.output.append(helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, ["batch", *dims[1:]] if dims else None))
+    sub.graph.output.append(helper.make_tensor_value_info(LATENT, onnx.TensorProto.FLOAT, ["batch", *per_state] if dims else None))
     return sub
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pwconvert.agents.blackbox import BlackBox, split_graph
+from pwconvert.agents.blackbox import BlackBox, split_agent
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
 from pwconvert.runtime import sha256_file
@@ -175,9 +175,9 @@ def module_reference(module: torch.nn.Module, path: Path) -> Callable[[np.ndarra
 
 
 def black_box_from_module(
-    module: torch.nn.Module, obs_shape: tuple[int, ...], fmt: str, path: Path, head: str | None, **extra: Any
+    module: torch.nn.Module, obs_shape: tuple[int, ...], fmt: str, path: Path, head: str | None, latent: str | None = None, **extra: Any
 ) -> BlackBox:
-    """Export the whole agent to ONNX and split it at its final linear layer (`extra` fills BlackBox fields)."""
+    """Export the whole agent to ONNX and split it at `latent` or its final linear layer (`extra` fills BlackBox fields)."""
     reference = module_reference(module, path)
     reference(np.zeros((2, *obs_shape), np.float32))  # a shape mismatch is reported here, plainly
     try:
@@ -187,8 +187,7 @@ def black_box_from_module(
             f"{path}: the agent could not be exported to ONNX: {last_line(exc)}. pwconvert needs a forward pass "
             "that torch.export or the TorchScript exporter can follow (no data-dependent Python control flow)."
         ) from None
-    encoder, linear, layers = split_graph(model, head, path)
-    return BlackBox(fmt, path, sha256_file(path), encoder, linear, layers, reference, **extra)
+    return BlackBox(fmt, path, sha256_file(path), split_agent(model, head, latent, path), reference, **extra)
 
 
 def load_torch_black_box(path: Path, fmt: str, spec: AgentSpec, observation: ObservationSpace | None, trust: bool) -> BlackBox:
@@ -202,4 +201,4 @@ def load_torch_black_box(path: Path, fmt: str, spec: AgentSpec, observation: Obs
     else:
         shape = observation.shape
     details = {"factory": spec.factory} if spec.factory and fmt == "torch" else {}
-    return black_box_from_module(module, shape, fmt, path, spec.head, details=details)
+    return black_box_from_module(module, shape, fmt, path, spec.head, spec.latent, details=details)
