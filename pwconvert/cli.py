@@ -91,15 +91,20 @@ def _wrap_table(result: Any) -> Table:
     table.add_column("measure")
     table.add_column("value", justify="right")
     as_text = (lambda v: f"{100 * v:.2f}%") if result.metric == "accuracy" else (lambda v: f"{v:.4g}")
-    for split in ("train", "val", "test"):
-        if split in result.fidelity:
-            label = {"train": "training", "val": "validation", "test": "held-out"}[split]
-            table.add_row(f"{result.metric} vs black box, {label} episodes", as_text(result.fidelity[split]))
-    if result.evaluation:
+    if result.evaluation:  # the headline: fidelity where the bundle itself drives
         ev = result.evaluation
+        score = ev["on_policy"]
+        table.add_row(f"[bold]on-policy {result.metric}[/] (bundle drives, {score['states']} states)", f"[bold]{as_text(score['value'])}[/]")
+        if "near_tie" in score:
+            table.add_row(f"  within {100 * score['near_tie_margin']:.0f}% of the best action value", f"{100 * score['near_tie']:.2f}%")
         table.add_row(f"reward, bundle ({ev['episodes']} episodes)", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
-        table.add_row(f"{result.metric} on states the bundle visits", as_text(ev["fidelity_on_visited"]))
+    for split in ("test", "val", "train"):
+        if split in result.fidelity:
+            label = {"train": "training", "val": "validation", "test": "held-out"}[split]
+            table.add_row(f"{label} {result.metric} (black-box episodes)", as_text(result.fidelity[split]))
+    if len(result.dagger) > 1:
+        table.add_row(f"on-policy {result.metric} per DAgger round", " -> ".join(as_text(r["value"]) for r in result.dagger))
     worst = max(result.export.max_abs_diff.values())
     table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tolerance)")
     for stage, seconds in result.timings.items():

@@ -75,7 +75,7 @@ def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Pat
     from pwconvert.agents import load_black_box
 
     source = bundle.meta["source_agent"]
-    spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
+    spec = AgentSpec.from_source(source)
     return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
 
 

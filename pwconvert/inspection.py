@@ -54,6 +54,7 @@ def inspect_agent(
         "sha256": black_box.sha256,
         **black_box.details,
         "linear layers": layer_list(black_box.layers),
+        "head (final linear layer)": f"{black_box.head.name} ({black_box.head.shape})" if black_box.head is not None else "none: split at agent.latent",
         "latent candidates (agent.latent)": candidate_list(black_box.split.candidates),
         "split": note or (f"z = output of '{black_box.split.latent}' (agent.latent)" if black_box.head is None else f"z = input of the final linear layer '{black_box.head.name}' ({black_box.head.shape})"),
         "latent size": black_box.latent_size,

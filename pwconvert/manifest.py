@@ -33,6 +33,18 @@ class AgentSpec:
     """For a state dict: 'package.module:function' that builds the module the weights belong to."""
     base_dir: Path | None = None
     """The manifest's directory, searched first for the factory's module."""
+    q_values: bool | None = None
+    """Whether the agent's outputs are action values (DQN family), for the near-tie agreement; None: known for SB3
+    zips (DQN, QR-DQN), else taken as not."""
+
+    @classmethod
+    def from_source(cls, source: dict[str, Any]) -> "AgentSpec":
+        """The spec that loads a bundle's source agent the way wrap did (factories found from the current directory)."""
+        head = source.get("head")
+        return cls(
+            head=head, latent=None if head else source.get("latent"), factory=(source.get("details") or {}).get("factory"),
+            base_dir=Path.cwd(), q_values=source.get("q_values"),
+        )
 
 
 @dataclass(frozen=True)
@@ -116,10 +128,16 @@ class ActionSpec:
 class TrainingConfig:
     prototype_size: int = 50
     """Width of each projection head's space (the paper's reference code: 50; 16 for CartPole)."""
-    epochs: int = 30
-    batch_size: int = 256
-    """The reference code used 32-128; 256 keeps fidelity on both examples and trains 3x faster than 64 (benchmarks/)."""
-    lr: float = 0.01
+    epochs: int | None = None
+    """A fixed number of epochs (the best one on validation is kept); None: train until validation stops improving."""
+    patience: int = 15
+    """Without a fixed `epochs`: stop after this many epochs in which the validation loss did not improve by 0.1%."""
+    max_steps: int = 20_000
+    """Budget of optimizer steps per fit, whatever the stopping rule."""
+    max_seconds: float | None = None
+    """Optional wall-clock budget per fit (a wrap that hits it is no longer reproducible to the byte)."""
+    batch_size: int = 512
+    lr: float = 0.02
     """Adam learning rate."""
     lr_decay: float = 0.95
     """Exponential learning-rate decay per epoch."""
@@ -129,7 +147,14 @@ class TrainingConfig:
     holdout: float = 0.2
     """Fraction of episodes held out to measure fidelity; never trained on."""
     validation: float = 0.1
-    """Fraction of episodes used to pick the best epoch (0: keep the last epoch)."""
+    """Fraction of episodes used to stop training and pick the best epoch (0: the training loss decides)."""
+    threads: int = 1
+    """torch threads while training: the heads are small, and more threads collapse when another process is busy."""
+    dagger: int = 3
+    """DAgger rounds after the first fit: the wrapper drives, the black box labels what it visits, the heads retrain
+    on everything; rounds stop early once on-policy agreement stops improving (0: off)."""
+    dagger_episodes: int | None = None
+    """Episodes the wrapper drives per DAgger round (None: a third of the data's episodes, at least 4; 10 with steps)."""
 
 
 @dataclass(frozen=True)

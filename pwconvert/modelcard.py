@@ -123,7 +123,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "## Provenance",
         "",
         f"- black box: `{meta['source_agent']['file']}` ({meta['source_agent']['format']}), sha256 `{meta['source_agent']['sha256']}`, "
-        f"latent z = {meta['source_agent'].get('latent') or 'input of ' + str(meta['source_agent']['head'])}, latent size {meta['source_agent']['latent_size']}",
+        f"latent z = {latent_text(meta['source_agent'])}, latent size {meta['source_agent']['latent_size']}",
         f"- data: {meta['data']['episodes']} episodes, {meta['data']['states']} states, seed {meta['data']['seed']}; "
         f"split by {meta['data']['split']['unit']}",
         f"- training: {meta['training']['epochs']} epochs (best {meta['training']['best_epoch']}), batch {meta['training']['batch_size']}, "
@@ -140,3 +140,10 @@ def describe_selection(proto: dict[str, Any]) -> str:
     if proto.get("dataset_index") is not None:
         text += f" → state #{proto['dataset_index']} (episode {proto['episode']}, step {proto['step']})"
     return text
+
+
+def latent_text(source: dict[str, Any]) -> str:
+    """Where z comes from: the input of the head layer, or the output of the layer named by agent.latent."""
+    if source.get("head") is None:
+        return f"output of `{source.get('latent')}` (agent.latent)"
+    return f"input of the head layer `{source['head']}`"

@@ -14,7 +14,7 @@ from typing import Any
 
 from PIL import Image
 
-from pwconvert.modelcard import describe_selection, fidelity_text, score_text
+from pwconvert.modelcard import describe_selection, fidelity_text, latent_text, score_text
 
 _STYLE = """
 body { font: 15px/1.45 system-ui, sans-serif; color: #222; margin: 2rem auto; max-width: 1100px; padding: 0 1rem; }
@@ -82,7 +82,7 @@ def render_report(meta: dict[str, Any], images: dict[str, Image.Image], sheet: s
 <style>{_STYLE}</style><script>{_CHECK}</script></head><body>
 <h1>{e(meta['name'])}: an interpretable {e(meta['env']['id'])} agent</h1>
 <p class="muted">Prototype-Wrapper Network made by pwconvert {e(meta['pwconvert_version'])} from <code>{e(source['file'])}</code>
-({e(source['format'])}, head layer <code>{e(source['head'])}</code>).</p>
+({e(source['format'])}; latent z: {e(latent_text(source)).replace('`', '')}).</p>
 <p>Every decision is explained by construction: for each action, the similarity of the current state to that action's
 prototypes, weighted by W', gives the action's score. The agent acts because the state looks like these prototypes.</p>
 <h2>Prototypes by action</h2>

@@ -147,12 +147,13 @@ class Trajectories:
 
 
 def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
-    """`policy`, with the black box's own action on every state it meets kept as extras['reference']."""
+    """`policy`, with the black box's own action (and output) on every state it meets kept as extras['reference']
+    (and extras['reference_outputs'])."""
 
     def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         chosen, extras = policy(obs)
-        reference, _ = black_box.act(obs, actions)
-        return chosen, {**extras, "reference": reference}
+        reference, theirs = black_box.act(obs, actions)
+        return chosen, {**extras, "reference": reference, "reference_outputs": theirs["outputs"]}
 
     return act
 

@@ -2,13 +2,16 @@
 
 Loss as in the paper: cross-entropy against the black box's action for discrete action spaces, MSE against
 its action for continuous ones. Data is split by episode, so the held-out fidelity is measured on whole
-episodes the heads never saw; a validation split picks the best epoch.
+episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +65,10 @@ class TrainResult:
     best_epoch: int
     history: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
+    steps: int = 0
+    """Optimizer steps taken."""
+    stopped: str = ""
+    """Why training stopped: 'epochs', 'patience', 'max_steps' or 'max_seconds'."""
 
 
 def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap) -> tuple[float, float]:
@@ -92,10 +99,27 @@ def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bo
     return F.mse_loss(model.activate(values), target)
 
 
-def _better(metric: str, score: float, best: float | None) -> bool:
+def _better(metric: str, score: tuple[float, float], best: tuple[float, float] | None) -> bool:
+    """(metric, loss) against the best so far: the metric decides, the loss breaks ties (accuracy saturates)."""
     if best is None:
         return True
-    return score > best if metric == "accuracy" else score < best
+    if score[0] != best[0]:
+        return score[0] > best[0] if metric == "accuracy" else score[0] < best[0]
+    return score[1] < best[1]
+
+
+IMPROVEMENT = 1e-3
+"""A validation loss counts as improved when it falls below the best so far by this fraction."""
+
+
+@contextlib.contextmanager
+def _threads(count: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def train_pwnet(
@@ -108,15 +132,37 @@ def train_pwnet(
     config: TrainingConfig,
     actions: ActionMap,
     show_progress: bool = False,
+    start: PWNet | None = None,
 ) -> TrainResult:
-    """Train the heads with Adam and exponential learning-rate decay; keep the best epoch on validation.
+    """Train the heads with Adam and exponential learning-rate decay until validation stops improving.
 
-    `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`).
+    `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
+    follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
+    for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
+    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds).
     """
+    with _threads(config.threads):
+        return _train(prototype_latents, weights, activations, latents, targets, splits, config, actions, show_progress, start)
+
+
+def _train(
+    prototype_latents: np.ndarray,
+    weights: np.ndarray,
+    activations: tuple[str, ...],
+    latents: np.ndarray,
+    targets: np.ndarray,
+    splits: Splits,
+    config: TrainingConfig,
+    actions: ActionMap,
+    show_progress: bool,
+    start: PWNet | None,
+) -> TrainResult:
     started = time.perf_counter()
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
+    if start is not None:
+        model.heads.load_state_dict(start.heads.state_dict())
     optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
     schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     z = torch.as_tensor(latents, dtype=torch.float32)
@@ -126,9 +172,12 @@ def train_pwnet(
     discrete = actions.space.discrete
     metric = "accuracy" if discrete else "mse"
     history: list[dict[str, float]] = []
-    best_score, best_epoch, best_state = None, config.epochs, None
-    with Progress("training", total=config.epochs, enabled=show_progress) as bar:
-        for epoch in range(1, config.epochs + 1):
+    best_score, best_epoch, best_state = None, 0, None
+    best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
+    total_epochs = config.epochs or max(1, -(-config.max_steps // max(1, -(-len(z_train) // config.batch_size))))
+    with Progress("training", total=total_epochs, enabled=show_progress) as bar:
+        while not stopped:
+            epoch += 1
             model.train()
             epoch_started = time.perf_counter()
             order = torch.randperm(len(z_train), generator=generator)
@@ -140,23 +189,40 @@ def train_pwnet(
                 loss.backward()
                 optimizer.step()
                 total += loss.item() * len(batch)
+                steps += 1
+                if steps >= config.max_steps:
+                    break
             schedule.step()
             model.eval()
             entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train)), "seconds": time.perf_counter() - epoch_started}
             status = f"loss {entry['train_loss']:.4f}"
+            watched = entry["train_loss"]
             if len(z_val):
                 entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
                 status += f"  val {metric} {entry['val_' + metric]:.4f}"
-                if _better(metric, entry["val_" + metric], best_score):
-                    best_score, best_epoch = entry["val_" + metric], epoch
+                watched = entry["val_loss"]
+                if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
+                    best_score, best_epoch = (entry["val_" + metric], entry["val_loss"]), epoch
                     best_state = copy.deepcopy(model.heads.state_dict())
+            since = 0 if watched < best_loss * (1 - IMPROVEMENT) else since + 1
+            best_loss = min(best_loss, watched)
             history.append(entry)
             bar.advance(1, status=status)
+            if config.epochs is not None:
+                stopped = "epochs" if epoch >= config.epochs else ""
+            elif since >= config.patience:
+                stopped = "patience"
+            if steps >= config.max_steps:
+                stopped = "max_steps"
+            elif config.max_seconds is not None and time.perf_counter() - started >= config.max_seconds:
+                stopped = "max_seconds"
     if best_state is not None:
         model.heads.load_state_dict(best_state)
+    else:
+        best_epoch = epoch
     model.eval()
     model.cache_prototypes()
     scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
     if len(z_val):
         scores["val"] = fidelity(model, z_val, y_val, actions)[0]
-    return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started)
+    return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped)

@@ -254,7 +254,7 @@ def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed
     spec = EnvSpec.from_json(meta["env"])
     observation, space = spaces_of(make_env(spec), spec)
     source = meta["source_agent"]
-    agent_spec = AgentSpec(head=source["head"], factory=(source.get("details") or {}).get("factory"), base_dir=Path.cwd())
+    agent_spec = AgentSpec.from_source(source)
     black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize)
     visited = run_episodes(spec, labelled(lambda obs: (ctx.run(obs)["action"], {}), black_box, black_box.action_map(space)), seed=seed, episodes=episodes, keep_obs=False)
     expected = visited.extras["reference"]

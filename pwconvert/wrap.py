@@ -51,6 +51,8 @@ from pwconvert.rollout import Trajectories, labelled, random_policy, run_episode
 from pwconvert.runtime import familiarity_scores, input_dtype, make_session, tune_session_options
 from pwconvert.spaces import ActionSpace, ObservationSpace
 from pwconvert.torch_onnx import OPSET
+from pwconvert.dagger import DaggerResult, dagger
+from pwconvert.fidelity import on_policy
 from pwconvert.train import Splits, TrainResult, split_rows, train_pwnet
 from pwconvert.validate import Report, validate_bundle
 
@@ -78,6 +80,8 @@ class WrapResult:
     """Wall seconds per stage."""
     peak_rss_mb: dict[str, float] = field(default_factory=dict)
     """The process's peak resident memory when each stage ended (monotone: a peak so far)."""
+    dagger: list[dict[str, Any]] = field(default_factory=list)
+    """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
 
 
 class _Stages:
@@ -110,7 +114,11 @@ class _Run:
     splits: Splits
     prototypes: list[Prototype]
     weights: np.ndarray  # W' (M, P)
+    first: TrainResult
+    """The first fit, on the black box's own episodes."""
+    rounds: DaggerResult
     trained: TrainResult
+    """The wrapper kept: the most faithful on its own trajectories."""
     policy: ExportedPolicy
     probe: LatentProbe
     export_check: ExportCheck
@@ -162,11 +170,12 @@ def wrap(
         weights[proto.action, j] = proto.spec.weight
     activations = () if action_space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
 
+    latents, targets = data.extras["latents"], actions.normalized(data.actions)
     with stage("train"):
-        trained = train_pwnet(
-            prototype_latents, weights, activations, data.extras["latents"], actions.normalized(data.actions),
-            splits, manifest.training, actions, show_progress,
-        )
+        first = train_pwnet(prototype_latents, weights, activations, latents, targets, splits, manifest.training, actions, show_progress)
+    with stage("dagger"):
+        rounds = dagger(first, prototype_latents, weights, activations, latents, targets, splits, manifest, black_box, actions, show_progress)
+    trained = rounds.trained
     policy = ExportedPolicy(trained.model, actions).eval()
 
     with stage("export"):
@@ -182,7 +191,7 @@ def wrap(
             evaluation = _evaluate(model, black_box, manifest, actions, familiarity["threshold"], show_progress)
 
     run = _Run(
-        manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, trained, policy, probe,
+        manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
         export_check, evaluation, session_options, latencies, familiarity,
     )
     with stage("bundle"):
@@ -218,7 +227,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds)
 
 
 def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
@@ -287,6 +296,7 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
         "pwnet": ours.return_stats(),
         "black_box": theirs.return_stats(),
         "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
+        "on_policy": on_policy(actions.space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values),
         "visited_states": len(ours),
         "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)),
     }
@@ -361,7 +371,8 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         "name": manifest.name,
         "run": {  # what differs between two wraps of the same inputs; bundle.json's integrity hashes it apart
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "training_seconds": round(run.trained.seconds, 3),
+            "training_seconds": round(run.first.seconds, 3),
+            "dagger_training_seconds": round(sum(r.get("train_seconds", 0.0) for r in run.rounds.rounds), 3),
             "batch_1_latency_us": run.latencies,
         },
         "source_agent": {
@@ -369,6 +380,7 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "format": black_box.format,
             "sha256": black_box.sha256,
             "head": black_box.head.name if black_box.head is not None else None,
+            "q_values": black_box.q_values,
             "latent": black_box.split.latent,
             "latent_size": black_box.latent_size,
             "split_check_max_abs_diff": run.split_diff,
@@ -394,7 +406,10 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
         },
         "runtime": run.session_options,
         "familiarity": run.familiarity,
-        "training": {**asdict(manifest.training), "best_epoch": run.trained.best_epoch, "torch": torch.__version__},
+        "training": {
+            **asdict(manifest.training), "best_epoch": run.first.best_epoch, "epochs_run": len(run.first.history), "steps": run.first.steps,
+            "stopped": run.first.stopped, "torch": torch.__version__,
+        },
         "data": {
             "episodes": int(len(data.episode_seeds)),
             "states": len(data),
@@ -404,7 +419,8 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "black_box_return": data.return_stats(),
         },
         "metrics": {
-            "fidelity": {"metric": run.trained.metric, **run.trained.fidelity},
+            "fidelity": {"metric": run.trained.metric, **run.trained.fidelity, **_on_policy_headline(run.evaluation)},
+            "dagger": {"kept_round": run.rounds.kept, "rounds": [{k: v for k, v in r.items() if k != "train_seconds"} for r in run.rounds.rounds]},
             "export": {
                 "max_abs_diff": run.export_check.max_abs_diff,
                 "tolerance_used": run.export_check.tolerance_used,
@@ -415,3 +431,14 @@ def _bundle_meta(run: _Run) -> dict[str, Any]:
             "evaluation": run.evaluation,
         },
     }
+
+
+def _on_policy_headline(evaluation: dict[str, Any] | None) -> dict[str, Any]:
+    """The fidelity that matters, on the bundle's own trajectories, beside the held-out and training figures."""
+    if not evaluation:
+        return {}
+    score = evaluation["on_policy"]
+    headline = {"on_policy": score["value"], "on_policy_states": score["states"]}
+    if "near_tie" in score:
+        headline["on_policy_near_tie"] = score["near_tie"]
+    return headline

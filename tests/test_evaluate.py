@@ -26,7 +26,7 @@ def test_json_matches_the_schema_and_the_same_seeds_give_the_same_numbers(bundle
     assert schema_errors(first, "evaluation") == []
     assert first["agent"]["is_source"] and first["fidelity"]["metric"] == "accuracy" and len(first["bundle_reward"]["returns"]) == 4
     assert _evaluate(bundle_copy, "--agent", str(EXAMPLE_AGENT), "--episodes", "4", "--seed", "123", "--no-record") == first
-    other = _evaluate(bundle_copy, "--episodes", "4", "--seed", "124", "--no-record")
+    other = _evaluate(bundle_copy, "--episodes", "4", "--seed", "9123", "--no-record")  # no episode in common with seeds 123-126
     assert other["states"] != first["states"] or other["bundle_reward"]["returns"] != first["bundle_reward"]["returns"] or other["unfamiliar_rate"] != first["unfamiliar_rate"]
     assert "agent" not in other and schema_errors(other, "evaluation") == []
 

@@ -67,7 +67,7 @@ def test_unknown_key_suggests_the_right_one(tmp_path: Path) -> None:
 def test_wrong_type_names_the_field(tmp_path: Path) -> None:
     data = _example()
     data["training"]["epochs"] = "many"
-    with pytest.raises(ManifestError, match=r"training\.epochs: \"many\" should be of type integer"):
+    with pytest.raises(ManifestError, match=r"training\.epochs: \"many\" should be of type \['integer', 'null'\]"):
         load_manifest(_write(tmp_path, yaml.safe_dump(data)))
 
 

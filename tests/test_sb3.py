@@ -202,11 +202,11 @@ def test_unsupported_policies_are_explained(sb3_zoo, tmp_path: Path) -> None:
         if item != "data":
             return content
         data = json.loads(content)
-        data["policy_class"]["__module__"] = "sb3_contrib.qrdqn.policies"
+        data["policy_class"]["__module__"] = "sb3_contrib.ppo_recurrent.policies"
         return json.dumps(data).encode()
 
     custom = _rewrite_zip(zoo.path, tmp_path / "custom.zip", other_library)
-    with pytest.raises(AgentError, match="sb3_contrib.qrdqn.policies' is not supported.*PPO, A2C, DQN, SAC and TD3"):
+    with pytest.raises(AgentError, match="sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3"):
         load_black_box(custom, AgentSpec(), None)
 
 

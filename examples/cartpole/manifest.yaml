@@ -25,10 +25,6 @@ actions:
         state: {select: class_mean}
 training:
   prototype_size: 16      # the reference code's size for CartPole
-  epochs: 30
-  batch_size: 256
-  lr: 0.01
-  lr_decay: 0.95
   seed: 0
 evaluation:
   episodes: 30

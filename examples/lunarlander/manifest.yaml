@@ -28,10 +28,6 @@ actions:
       - {name: descending left of the pad, weight: 1.0, state: {select: class_mean}}
 training:
   prototype_size: 50
-  epochs: 30
-  batch_size: 256
-  lr: 0.01
-  lr_decay: 0.95
   seed: 0
 evaluation:
   episodes: 30

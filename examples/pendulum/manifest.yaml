@@ -21,7 +21,6 @@ actions:
       - {name: full torque clockwise, weight: -1.0, state: {ideal: [-2.0]}}
 training:
   prototype_size: 50
-  epochs: 30
   seed: 0
 evaluation:
   episodes: 30

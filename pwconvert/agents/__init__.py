@@ -70,6 +70,17 @@ def load_black_box(
     `observation` is the environment's space; without it the input shape comes from the checkpoint.
     `vecnormalize` (SB3 only) is a VecNormalize.save() file whose statistics join the graph.
     """
+    black_box = _load(path, spec, observation, trust, vecnormalize)
+    known = black_box.details.get("algorithm") in VALUE_BASED
+    black_box.q_values = spec.q_values if spec.q_values is not None else known
+    return black_box
+
+
+VALUE_BASED = ("DQN", "QR-DQN")
+"""stable-baselines3 algorithms whose outputs are action values."""
+
+
+def _load(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool, vecnormalize: str | Path | None) -> BlackBox:
     path = Path(path)
     found = detect_format(path)
     if spec.format != "auto" and spec.format != found:

@@ -77,6 +77,8 @@ class BlackBox:
     """The action space the checkpoint declares (SB3), else None."""
     details: dict[str, str] = field(default_factory=dict)
     """Format-specific facts for `inspect` (algorithm, policy, preprocessing)."""
+    q_values: bool = False
+    """Whether the agent's outputs are action values (DQN family): fidelity is then also measured up to near-ties."""
     _session: object = field(default=None, repr=False)
     _sizes: tuple[int, int] | None = field(default=None, repr=False)
 
@@ -103,8 +105,8 @@ class BlackBox:
     def _probe_sizes(self) -> tuple[int, int]:
         """(latent size, output size), from one run of the graph on zero observations."""
         if self._sizes is None:
-            dims = self.encoder.graph.input[0].type.tensor_type.shape.dim[1:]
-            shape = self.observation_space.shape if self.observation_space is not None else tuple(d.dim_value or 1 for d in dims)
+            dims = self.encoder.graph.input[0].type.tensor_type.shape.dim[1:]  # the environment's layout, as exported
+            shape = tuple(d.dim_value or 1 for d in dims)
             z, y = self._run(np.zeros((2, *shape), np.float32), [LATENT, HEAD_OUTPUT])
             self._sizes = (int(z.shape[1]), int(np.prod(y.shape[1:])))
         return self._sizes

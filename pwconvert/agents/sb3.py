@@ -1,4 +1,4 @@
-"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; MlpPolicy and CnnPolicy), rebuilt without unpickling.
+"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; sb3-contrib's QR-DQN, TQC; MlpPolicy and CnnPolicy), rebuilt without unpickling.
 
 A zip holds `data` (JSON whose non-JSON values are base64 cloudpickle, each with readable fields beside it) and
 `policy.pth` (a state dict). pwconvert reads only the readable JSON fields and loads `policy.pth` with
@@ -9,6 +9,10 @@ own module names, so its weights load strictly and its layers keep SB3's names (
     DQN        q_net.features_extractor -> q_net.q_net[:-1] -> q_net.q_net[-1]
     SAC        actor.features_extractor -> actor.latent_pi -> actor.mu, then tanh and unscaling
     TD3        actor.features_extractor -> actor.mu[:-2] -> actor.mu[-2], then tanh and unscaling
+    QR-DQN     quantile_net.features_extractor -> quantile_net.quantile_net[:-1] -> quantile_net.quantile_net[-1],
+               its n_quantiles * n_actions outputs folded into n_actions: the weights and biases averaged over
+               the quantiles (predict's mean over quantiles is linear), then argmax
+    TQC        as SAC (TQC differs from SAC in its critics only)
 
 SB3's pre-processing (VecNormalize statistics, channel-first transposition, division of pixels by 255,
 flattening) is part of the rebuilt module and so of the exported graph.
@@ -41,9 +45,12 @@ FAMILIES = {
     "stable_baselines3.dqn.policies": "DQN",
     "stable_baselines3.sac.policies": "SAC",
     "stable_baselines3.td3.policies": "TD3",
+    "sb3_contrib.qrdqn.policies": "QR-DQN",
+    "sb3_contrib.tqc.policies": "TQC",
 }
+SUPPORTED = "stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies and sb3-contrib's QR-DQN and TQC policies"
 ACTIVATIONS = {"ReLU": nn.ReLU, "Tanh": nn.Tanh, "ELU": nn.ELU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU, "GELU": nn.GELU, "Sigmoid": nn.Sigmoid}
-DEFAULT_ACTIVATION = {"actor-critic (PPO/A2C)": nn.Tanh, "DQN": nn.ReLU, "SAC": nn.ReLU, "TD3": nn.ReLU}
+DEFAULT_ACTIVATION = {"actor-critic (PPO/A2C)": nn.Tanh, "DQN": nn.ReLU, "SAC": nn.ReLU, "TD3": nn.ReLU, "QR-DQN": nn.ReLU, "TQC": nn.ReLU}
 NATURE_CNN = ((8, 4), (4, 2), (3, 1))  # (kernel, stride) of NatureCNN's three convolutions
 
 
@@ -238,6 +245,44 @@ class DQNActor(nn.Module):
         return self.q_net.q_net(self.q_net.features_extractor(self.preprocess(obs)))
 
 
+class QRDQNActor(nn.Module):
+    """QR-DQN's quantile_net with its last layer already folded to n_actions outputs (see fold_quantiles)."""
+
+    def __init__(self, state: dict[str, torch.Tensor], pre: Preprocess, activation: type[nn.Module], path: Path) -> None:
+        super().__init__()
+        self.preprocess = pre
+        self.quantile_net = _Node()
+        self.quantile_net.features_extractor = _features(state, "quantile_net.features_extractor", path)
+        self.quantile_net.quantile_net = _mlp(state, "quantile_net.quantile_net", activation, trailing=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.quantile_net.quantile_net(self.quantile_net.features_extractor(self.preprocess(obs)))
+
+
+def fold_quantiles(state: dict[str, torch.Tensor], n_actions: int, declared: Any, path: Path) -> tuple[dict[str, torch.Tensor], int]:
+    """QR-DQN's last layer averaged over its quantiles, and the number of quantiles.
+
+    predict() views the layer's outputs as (n_quantiles, n_actions), takes the mean over the quantiles and then
+    the argmax; the mean of linear outputs is the output of the mean weights and biases, so the folded layer
+    gives the agent's mean Q-values itself (the average is taken in float64, then stored as float32).
+    """
+    prefix = "quantile_net.quantile_net"
+    indices = [int(m.group(1)) for k in state if (m := re.fullmatch(re.escape(prefix) + r"\.(\d+)\.weight", k))]
+    if not indices:
+        raise AgentError(f"{path}: policy.pth lacks '{prefix}' for a QR-DQN policy; the zip is damaged or not a QR-DQN model.")
+    name = f"{prefix}.{max(indices)}"
+    weight, bias = state[f"{name}.weight"], state.get(f"{name}.bias")
+    if bias is None or weight.shape[0] % n_actions:
+        raise AgentError(f"{path}: QR-DQN's last layer {name} has {weight.shape[0]} outputs, not n_quantiles x {n_actions} actions (with a bias).")
+    n_quantiles = weight.shape[0] // n_actions
+    if declared is not None and int(declared) != n_quantiles:
+        raise AgentError(f"{path}: policy_kwargs declare {declared} quantiles, but {name} has {weight.shape[0]} outputs for {n_actions} actions.")
+    folded = dict(state)
+    folded[f"{name}.weight"] = weight.double().view(n_quantiles, n_actions, -1).mean(0).float()
+    folded[f"{name}.bias"] = bias.double().view(n_quantiles, n_actions).mean(0).float()
+    return folded, n_quantiles
+
+
 class SACActor(nn.Module):
     def __init__(self, state: dict[str, torch.Tensor], pre: Preprocess, activation: type[nn.Module], path: Path) -> None:
         super().__init__()
@@ -266,7 +311,7 @@ class TD3Actor(nn.Module):
         return self.actor.mu(self.actor.features_extractor(self.preprocess(obs)))
 
 
-ACTORS = {"actor-critic (PPO/A2C)": ActorCriticActor, "DQN": DQNActor, "SAC": SACActor, "TD3": TD3Actor}
+ACTORS = {"actor-critic (PPO/A2C)": ActorCriticActor, "DQN": DQNActor, "SAC": SACActor, "TD3": TD3Actor, "QR-DQN": QRDQNActor, "TQC": SACActor}
 
 
 @dataclass
@@ -282,6 +327,7 @@ class Rebuilt:
     squash_output: bool
     preprocess: Preprocess
     cnn: bool
+    n_quantiles: int | None = None  # QR-DQN: the quantiles folded into the head
 
 
 def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormalize: Path | None = None) -> Rebuilt:
@@ -290,7 +336,7 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     module_name = _readable(data, "policy_class").get("__module__")
     family = FAMILIES.get(str(module_name))
     if family is None:
-        raise AgentError(f"{path}: policy class from '{module_name}' is not supported; pwconvert rebuilds stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies.")
+        raise AgentError(f"{path}: policy class from '{module_name}' is not supported; pwconvert rebuilds {SUPPORTED}.")
     declared_obs, declared_act = declared_spaces(data, path)
     activation, normalize_images, squash_output = _policy_options(data, family, path)
     if observation is not None:
@@ -298,6 +344,11 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     env_obs = observation or declared_obs
     stats = load_vecnormalize(vecnormalize, env_obs.shape) if vecnormalize is not None else None
     pre = Preprocess(stats, declared_obs.channels_last_of_me(env_obs.shape), scale_pixels=env_obs.is_image and normalize_images)
+    n_quantiles = None
+    if family == "QR-DQN":
+        if not declared_act.discrete:
+            raise AgentError(f"{path}: a QR-DQN policy with a {declared_act.kind} action space; QR-DQN acts on Discrete actions only.")
+        state, n_quantiles = fold_quantiles(state, declared_act.size, _readable(data, "policy_kwargs").get("n_quantiles"), path)
     try:
         actor = ACTORS[family](state, pre, activation, path)
     except KeyError as exc:
@@ -307,13 +358,13 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     if problems.missing_keys:
         raise AgentError(f"{path}: policy.pth lacks {problems.missing_keys[:4]} for a {family} policy (SB3 {version}).")
     cnn = any(".cnn.0.weight" in k for k in state)
-    return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn)
+    return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn, n_quantiles)
 
 
 def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, vecnormalize: Path | None) -> BlackBox:
     """Rebuild the zip's actor and split it; `observation` is the environment's space (None: as declared)."""
     built = rebuild(path, observation, vecnormalize)
-    squash = "tanh" if built.family in ("SAC", "TD3") or built.squash_output else "identity"
+    squash = "tanh" if built.family in ("SAC", "TD3", "TQC") or built.squash_output else "identity"
     pre = built.preprocess
     steps = (("VecNormalize", pre.normalize), ("HWC->CHW", pre.transpose), ("/255", pre.scale_pixels), ("flatten", not built.cnn))
     details = {
@@ -324,10 +375,12 @@ def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, 
         "preprocessing": ", ".join(step for step, on in steps if on) or "none",
         "postprocessing": "argmax" if built.declared_act.discrete else ("tanh, unscale to bounds" if squash == "tanh" else "clip to bounds"),
     }
+    if built.n_quantiles is not None:
+        details["postprocessing"] = f"mean over {built.n_quantiles} quantiles (folded into the head's weights), argmax"
     if vecnormalize is not None:
         details["vecnormalize_sha256"] = sha256_file(vecnormalize)
     obs_shape = (observation or built.declared_obs).shape
     return black_box_from_module(
-        built.actor, obs_shape, "sb3", path, spec.head, squash=squash, rescale=squash == "tanh",
+        built.actor, obs_shape, "sb3", path, spec.head, spec.latent, squash=squash, rescale=squash == "tanh",
         observation_space=built.declared_obs, action_space=built.declared_act, details=details,
     )
