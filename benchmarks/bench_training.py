@@ -1,6 +1,6 @@
 """Training: pwconvert's batched heads against the paper-style loop trainer, on the LunarLander example's latents.
 
-Same cached latents, same split, same epochs, same seed. Also: achieved GFLOP/s against the machine's matmul
+Same cached latents, same split, same epochs (as many as pwconvert's default stopping rule ran), same seed. Also: achieved GFLOP/s against the machine's matmul
 throughput, and seconds per epoch as the number of prototypes (4, 16, 64) and of latents (10k, 100k, 1M) grows.
 """
 
@@ -47,14 +47,15 @@ def run() -> dict:
     test = data.splits.test
     ours = _ours(data, config)
     ours_epoch = float(np.median([e["seconds"] for e in ours.history]))
-    ref_model, ref_epoch = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, data.splits.train, config.epochs, config.seed, size=config.prototype_size)
+    epochs = len(ours.history)  # as many epochs as the default stopping rule ran
+    ref_model, ref_epoch = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, data.splits.train, epochs, config.seed, size=config.prototype_size)
     ref_accuracy = accuracy(ref_model, data.latents[test], data.targets[test])
-    small_batch = _ours(data, replace(config, batch_size=32))
+    small_batch = _ours(data, replace(config, batch_size=32, epochs=epochs))
     latent, count, size = data.latents.shape[1], data.weights.shape[1], config.prototype_size
     achieved = 3 * _flops_per_sample(latent, count, size) * len(data.splits.train) / ours_epoch / 1e9
     roof = matmul_gflops()
     result = {
-        "data": {"states": int(len(data.latents)), "train": int(len(data.splits.train)), "test": int(len(test)), "latent": latent, "prototypes": count, "prototype_size": size, "epochs": config.epochs},
+        "data": {"states": int(len(data.latents)), "train": int(len(data.splits.train)), "test": int(len(test)), "latent": latent, "prototypes": count, "prototype_size": size, "epochs": epochs},
         "reference": {"batch_size": 32, "seconds_per_epoch": ref_epoch, "test_accuracy": ref_accuracy},
         "pwconvert": {"batch_size": config.batch_size, "seconds_per_epoch": ours_epoch, "test_accuracy": ours.fidelity["test"], "best_epoch": ours.best_epoch},
         "pwconvert_batch_32": {"seconds_per_epoch": float(np.median([e["seconds"] for e in small_batch.history])), "test_accuracy": small_batch.fidelity["test"]},

@@ -81,7 +81,8 @@ class ExampleData:
     weights: np.ndarray
 
 
-def example_data(name: str, agent: str) -> ExampleData:
+def example_data(name: str, agent: str, manifest_path: Path | None = None, agent_path: Path | None = None) -> ExampleData:
+    """An example's data as `wrap` collects it (or another agent and manifest's, given their paths)."""
     from pwconvert.agents import load_black_box
     from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import load_manifest
@@ -89,9 +90,9 @@ def example_data(name: str, agent: str) -> ExampleData:
     from pwconvert.rollout import run_episodes
     from pwconvert.train import split_rows
 
-    manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
+    manifest = load_manifest(manifest_path or EXAMPLES / name / "manifest.yaml")
     observation, space = spaces_of(make_env(manifest.env), manifest.env)
-    black_box = load_black_box(EXAMPLES / name / agent, manifest.agent, observation)
+    black_box = load_black_box(agent_path or EXAMPLES / name / agent, manifest.agent, observation)
     actions = black_box.action_map(space)
     data = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=manifest.data.seed, episodes=manifest.data.episodes, num_envs=manifest.data.num_envs)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)

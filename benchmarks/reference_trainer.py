@@ -2,11 +2,13 @@
 
 One head module per prototype (Linear -> InstanceNorm1d -> ReLU -> Linear), visited in a Python loop; every
 batch pushes each prototype's latent through its head again (Algorithm 1, lines 9-10); batch size 32; Adam with
-exponential learning-rate decay; cross-entropy against the black box's action.
+exponential learning-rate decay; cross-entropy against the black box's action; with `eval_rows`, an evaluation
+pass over those rows after every epoch, keeping the best epoch, as the authors' scripts do.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 
@@ -37,7 +39,7 @@ class LoopPWNet(nn.Module):
         return torch.stack(values, dim=1)
 
 
-def train_reference(prototype_latents, weights, latents, targets, train_rows, epochs, seed, size=50, lr=0.01, decay=0.95, batch_size=32, max_steps=None):
+def train_reference(prototype_latents, weights, latents, targets, train_rows, epochs, seed, size=50, lr=0.01, decay=0.95, batch_size=32, max_steps=None, eval_rows=None):
     """(model, seconds per epoch); with `max_steps`, times that many steps and extrapolates one epoch."""
     warnings.filterwarnings("ignore", message=".*num_features.*")  # InstanceNorm1d on 2-D input, as in the paper's code
     torch.manual_seed(seed)
@@ -48,7 +50,7 @@ def train_reference(prototype_latents, weights, latents, targets, train_rows, ep
     y = torch.as_tensor(targets[train_rows])
     generator = torch.Generator().manual_seed(seed)
     steps_per_epoch = -(-len(z) // batch_size)
-    started, steps = time.perf_counter(), 0
+    started, steps, best, state = time.perf_counter(), 0, None, None
     for _ in range(epochs):
         for batch in torch.randperm(len(z), generator=generator).split(batch_size):
             loss = nn.functional.cross_entropy(model(z[batch]), y[batch])
@@ -59,6 +61,12 @@ def train_reference(prototype_latents, weights, latents, targets, train_rows, ep
             if max_steps is not None and steps >= max_steps:
                 return model, (time.perf_counter() - started) / steps * steps_per_epoch
         schedule.step()
+        if eval_rows is not None:
+            score = accuracy(model, latents[eval_rows], targets[eval_rows])
+            if best is None or score > best:
+                best, state = score, copy.deepcopy(model.state_dict())
+    if eval_rows is not None:
+        model.load_state_dict(state)
     return model, (time.perf_counter() - started) / epochs
 
 

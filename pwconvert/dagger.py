@@ -43,7 +43,7 @@ class DaggerResult:
 def episodes_per_round(manifest: Manifest) -> int:
     if manifest.training.dagger_episodes is not None:
         return manifest.training.dagger_episodes
-    return max(4, manifest.data.episodes // 3) if manifest.data.episodes is not None else 10
+    return max(4, manifest.data.episodes) if manifest.data.episodes is not None else 10
 
 
 def wrapper_policy(model: PWNet, black_box: BlackBox, actions: ActionMap) -> Policy:

@@ -150,11 +150,11 @@ class TrainingConfig:
     """Fraction of episodes used to stop training and pick the best epoch (0: the training loss decides)."""
     threads: int = 1
     """torch threads while training: the heads are small, and more threads collapse when another process is busy."""
-    dagger: int = 3
+    dagger: int = 6
     """DAgger rounds after the first fit: the wrapper drives, the black box labels what it visits, the heads retrain
     on everything; rounds stop early once on-policy agreement stops improving (0: off)."""
     dagger_episodes: int | None = None
-    """Episodes the wrapper drives per DAgger round (None: a third of the data's episodes, at least 4; 10 with steps)."""
+    """Episodes the wrapper drives per DAgger round (None: as many as the data's episodes, at least 4; 10 with steps)."""
 
 
 @dataclass(frozen=True)

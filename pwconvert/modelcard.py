@@ -35,6 +35,8 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "pipeline_tag": "reinforcement-learning",
         "metrics": [{"name": f"{metric} vs black box (held-out episodes)", "value": round(fid["test"], 6)}],
     }
+    if "on_policy" in fid:
+        header["metrics"].insert(0, {"name": f"{metric} vs black box (states the bundle visits)", "value": round(fid["on_policy"], 6)})
     if evaluation.get("pwnet"):
         header["metrics"].append({"name": f"mean episode reward ({evaluation['episodes']} episodes)", "value": round(evaluation["pwnet"]["mean"], 4)})
     discrete = meta["action_space"]["type"] == "discrete"
@@ -76,17 +78,12 @@ def render_model_card(meta: dict[str, Any]) -> str:
     lines += [
         "## Fidelity and reward",
         "",
+        FIDELITY_NOTE,
+        "",
         "| measure | value |",
         "|---|---|",
-        f"| {metric} vs black box, held-out episodes | {fidelity_text(fid.get('test'), metric)} |",
-        f"| {metric} vs black box, training episodes | {fidelity_text(fid.get('train'), metric)} |",
+        *(f"| {name} | {value} |" for name, value in fidelity_rows(meta)),
     ]
-    if evaluation.get("pwnet"):
-        lines += [
-            f"| reward, this bundle ({evaluation['episodes']} episodes) | {score_text(evaluation['pwnet'])} |",
-            f"| reward, black box (same seeds) | {score_text(evaluation.get('black_box'))} |",
-            f"| {metric} vs black box on the states this bundle visits | {fidelity_text(evaluation.get('fidelity_on_visited'), metric)} |",
-        ]
     latest = meta["metrics"].get("evaluate")
     if latest:
         line = f"Latest `pwconvert evaluate` ({latest['episodes']} episodes from seed {latest['seed']}): reward {score_text(latest['bundle_reward'])}"
@@ -147,3 +144,37 @@ def latent_text(source: dict[str, Any]) -> str:
     if source.get("head") is None:
         return f"output of `{source.get('latent')}` (agent.latent)"
     return f"input of the head layer `{source['head']}`"
+
+
+FIDELITY_NOTE = (
+    "Fidelity is measured against the black box's own action. The headline is on the states this bundle visits when it "
+    "drives (the evaluation episodes, each state labelled by the black box), where its explanations are used; the "
+    "held-out figure is on black-box episodes the heads never saw."
+)
+
+
+def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
+    """(measure, value) rows, the on-policy headline first; shared by the model card and the report."""
+    fid = meta["metrics"]["fidelity"]
+    metric = fid["metric"]
+    evaluation = meta["metrics"].get("evaluation") or {}
+    rows = []
+    if evaluation.get("on_policy"):
+        score = evaluation["on_policy"]
+        rows.append((f"**{metric} vs black box on the states this bundle visits** ({score['states']} states)", f"**{fidelity_text(score['value'], metric)}**"))
+        if "near_tie" in score:
+            rows.append((f"its action within {100 * score['near_tie_margin']:.0f}% of the black box's best action value", fidelity_text(score["near_tie"], "accuracy")))
+    rows += [
+        (f"{metric} vs black box, held-out black-box episodes", fidelity_text(fid.get("test"), metric)),
+        (f"{metric} vs black box, training episodes", fidelity_text(fid.get("train"), metric)),
+    ]
+    if evaluation.get("pwnet"):
+        rows += [
+            (f"reward, this bundle ({evaluation['episodes']} episodes)", score_text(evaluation["pwnet"])),
+            ("reward, black box (same seeds)", score_text(evaluation.get("black_box"))),
+        ]
+    dagger = meta["metrics"].get("dagger") or {}
+    if len(dagger.get("rounds", [])) > 1:
+        path = " → ".join(fidelity_text(r["value"], metric) for r in dagger["rounds"])
+        rows.append((f"DAgger: on-policy {metric} per round (round {dagger['kept_round']} kept)", path))
+    return rows

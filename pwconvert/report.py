@@ -14,7 +14,7 @@ from typing import Any
 
 from PIL import Image
 
-from pwconvert.modelcard import describe_selection, fidelity_text, latent_text, score_text
+from pwconvert.modelcard import FIDELITY_NOTE, describe_selection, fidelity_rows, latent_text
 
 _STYLE = """
 body { font: 15px/1.45 system-ui, sans-serif; color: #222; margin: 2rem auto; max-width: 1100px; padding: 0 1rem; }
@@ -43,8 +43,6 @@ def data_uri(image: Image.Image) -> str:
 def render_report(meta: dict[str, Any], images: dict[str, Image.Image], sheet: str) -> str:
     """The page for bundle.json `meta`; `images` maps each prototype's image path (and `sheet`) to its picture."""
     e = html.escape
-    fid = meta["metrics"]["fidelity"]
-    metric = fid["metric"]
     evaluation = meta["metrics"].get("evaluation") or {}
     familiarity = meta.get("familiarity") or {}
     cards = []
@@ -56,18 +54,9 @@ def render_report(meta: dict[str, Any], images: dict[str, Image.Image], sheet: s
             f'with <span class="{weight_class}">W\' {proto["weight"]:+g}</span></div>'
             f'<div class="muted"><code>{e(describe_selection(proto))}</code></div></div>'
         )
-    rows = [
-        (f"{metric} vs black box, held-out episodes", fidelity_text(fid.get("test"), metric)),
-        (f"{metric} vs black box, training episodes", fidelity_text(fid.get("train"), metric)),
-    ]
-    if evaluation:
-        rows += [
-            (f"reward, this bundle ({evaluation['episodes']} episodes)", score_text(evaluation.get("pwnet"))),
-            ("reward, black box (same seeds)", score_text(evaluation.get("black_box"))),
-            (f"{metric} vs black box on the states this bundle visits", fidelity_text(evaluation.get("fidelity_on_visited"), metric)),
-        ]
-        if "unfamiliar_rate" in evaluation:
-            rows.append(("states flagged unfamiliar in those episodes", f"{100 * evaluation['unfamiliar_rate']:.1f}%"))
+    rows = [(name.replace("**", ""), value.replace("**", "")) for name, value in fidelity_rows(meta)]
+    if evaluation and "unfamiliar_rate" in evaluation:
+        rows.append(("states flagged unfamiliar in the evaluation episodes", f"{100 * evaluation['unfamiliar_rate']:.1f}%"))
     table = "".join(f"<tr><td>{e(k)}</td><td>{e(v)}</td></tr>" for k, v in rows)
     source = meta["source_agent"]
     calibration = (
@@ -89,6 +78,7 @@ prototypes, weighted by W', gives the action's score. The agent acts because the
 <img class="sheet" alt="prototype sheet" src="{data_uri(images[sheet])}">
 <div class="cards">{''.join(cards)}</div>
 <h2>Fidelity and reward</h2>
+<p>{e(FIDELITY_NOTE)}</p>
 <table>{table}</table>
 <h2>Unfamiliar states</h2>
 {calibration}

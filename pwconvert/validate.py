@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 
 from pwconvert.bundle import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes
-from pwconvert.tolerances import compare_outputs
 from pwconvert.runtime import OUTPUTS, input_dtype, make_session, read_meta
 from pwconvert.schema_validation import schema_errors
 from pwconvert.spaces import ActionSpace
+from pwconvert.tolerances import compare_outputs, similarity_tolerance
 
 VECTOR_RTOL = 1e-4
 VECTOR_ATOL = 1e-4
@@ -220,8 +220,14 @@ def _weights(ctx: _Context) -> Outcome:
     eps = ctx.meta["model"]["similarity_eps"]
     sims = np.log((d2 + 1.0) / (d2 + eps))
     values = sims @ w["weights"].T
-    gap = max(float(np.max(np.abs(values - ctx.vectors["action_values"]))), float(np.max(np.abs(sims - ctx.vectors["similarities"]))))
-    return (gap <= WEIGHTS_TOL, f"weights.safetensors recomputes the test vectors within {gap:.2g}", f"{WEIGHTS_TOL:g}")
+    # The test vectors are float32: near a prototype their similarities carry float32 error that the slope of the
+    # similarity amplifies, so the tolerance widens there as the export check's does (pwconvert.tolerances).
+    sim_tolerance = similarity_tolerance(ctx.vectors["similarities"], w["prototypes"], eps, WEIGHTS_TOL, WEIGHTS_TOL)
+    value_tolerance = WEIGHTS_TOL + sim_tolerance @ np.abs(w["weights"]).T
+    sim_gap, value_gap = np.abs(sims - ctx.vectors["similarities"]), np.abs(values - ctx.vectors["action_values"])
+    gap = max(float(np.max(value_gap)), float(np.max(sim_gap)))
+    used = max(float(np.max(sim_gap / sim_tolerance)), float(np.max(value_gap / value_tolerance)))
+    return (used <= 1.0, f"weights.safetensors recomputes the test vectors within {gap:.2g} ({100 * used:.0f}% of tolerance)", f"{WEIGHTS_TOL:g} + {WEIGHTS_TOL:g}*|x|, float32-aware")
 
 
 def _action_space(ctx: _Context) -> Outcome:

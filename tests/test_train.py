@@ -93,3 +93,42 @@ def test_rescaled_actions_are_learned_before_the_affine_map_and_scored_in_env_un
     result = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, wide)
     narrow = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, ActionMap(BOX))
     assert result.fidelity["test"] == pytest.approx(4 * narrow.fidelity["test"], rel=1e-3)  # scale 2: MSE x 4
+
+
+def _fit_with(config: TrainingConfig, latents: np.ndarray, targets: np.ndarray):
+    episode = np.repeat(np.arange(len(latents) // 100), 100)
+    splits = split_rows(episode, 0.2, 0.1, 0)
+    protos = np.stack([latents[splits.train][targets[splits.train] == a][0] for a in range(DISCRETE.size)])
+    return train_pwnet(protos, np.eye(3, dtype=np.float32), (), latents, targets, splits, config, ActionMap(DISCRETE))
+
+
+def test_without_epochs_training_stops_when_validation_stops_improving() -> None:
+    """Separable clusters converge fast: the patience rule ends training long before the step budget."""
+    z, labels = _clusters()
+    result = _fit_with(TrainingConfig(prototype_size=8, patience=3, max_steps=100_000, seed=0), z, labels)
+    assert result.stopped == "patience"
+    epochs = len(result.history)
+    assert epochs < 100_000 / 5  # the budget would allow thousands of epochs of 5 steps
+    losses = np.array([e["val_loss"] for e in result.history])
+    best_before = np.minimum.accumulate(losses)[:-1]  # the best validation loss before each epoch
+    improved = losses[1:] < best_before * (1 - 1e-3)
+    assert not improved[-3:].any()  # the last `patience` epochs brought no 0.1% improvement ...
+    assert improved[:-3].any()  # ... after earlier epochs that did
+    assert result.fidelity["test"] > 0.97
+
+
+def test_the_step_budget_and_a_fixed_epoch_count_are_honoured() -> None:
+    z, labels = _clusters()
+    capped = _fit_with(TrainingConfig(prototype_size=8, max_steps=7, batch_size=128, seed=0), z, labels)
+    assert capped.stopped == "max_steps" and capped.steps == 7
+    fixed = _fit_with(TrainingConfig(prototype_size=8, epochs=4, patience=1, batch_size=128, seed=0), z, labels)
+    assert fixed.stopped == "epochs" and len(fixed.history) == 4
+
+
+def test_training_threads_are_restored() -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    z, labels = _clusters(600)
+    _fit_with(TrainingConfig(prototype_size=8, epochs=1, threads=1, seed=0), z, labels)
+    assert torch.get_num_threads() == before

@@ -35,6 +35,7 @@ training:
   # 32, not the paper's usual 50: at batch 1 the heads' cost is mostly reading their first layer's weights
   # (latent x prototypes x size), and 32 keeps the bundle within 1.25x of the CNN alone (benchmarks/PIXELS.md)
   prototype_size: 32
+  dagger_episodes: 4      # pixel episodes are slow to step; the held-out fit is already near-perfect here
   seed: 0
 evaluation:
   episodes: 30

@@ -1,0 +1,202 @@
+"""Fidelity where it matters: pwconvert's default training and DAgger against the paper authors' training loop.
+
+    python benchmarks/bench_fidelity.py     # about 10 minutes on 2 cores; writes fidelity.json and FIDELITY.md
+
+Per agent, on the same cached latents, split and prototypes: pwconvert's default fit (the stopping rule, one
+thread), its DAgger rounds, and a re-implementation of the authors' loop (one head module per prototype,
+prototypes re-encoded every batch, batch 32, 100 epochs, an evaluation pass after every epoch keeping the best).
+Each wrapper then drives 30 fresh episodes (the evaluation seeds wrap uses) with the black box labelling every
+state it visits: on-policy agreement, the near-tie agreement for value-based agents, and reward beside the black
+box's on the same seeds. Then training time with 1 and 2 torch threads, idle and beside a busy process.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "tests"))  # the dueling agent of the tests, built from the CartPole example
+
+from common import EXAMPLES, example_data, machine  # noqa: E402
+from reference_trainer import accuracy, train_reference  # noqa: E402
+
+EPISODES = 30
+REFERENCE_EPOCHS = 100
+THREAD_REPEATS = 3
+
+
+def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]:
+    """name -> (example folder, agent file, manifest path, agent path); the dueling net is written to `folder`."""
+    import yaml
+    from agents_for_tests import DuelingAgent
+
+    dueling = folder / "dueling.pt"
+    torch.jit.script(DuelingAgent().eval()).save(str(dueling))
+    manifest = yaml.safe_load((EXAMPLES / "cartpole" / "manifest.yaml").read_text())
+    manifest["agent"] = {"latent": "features"}
+    (folder / "dueling.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return {
+        "CartPole-v1, PPO (TorchScript)": ("cartpole", "agent.pt", None, None),
+        "LunarLander-v3, PPO (SB3)": ("lunarlander", "agent.zip", None, None),
+        "LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip", None, None),
+        "CartPole-v1, dueling Q-net via agent.latent (TorchScript)": ("cartpole", "", folder / "dueling.yaml", dueling),
+    }
+
+
+def _drive(policy, data, seed: int) -> dict:
+    """Run `policy` (obs -> (action, extras with the black box's labels)) for EPISODES episodes."""
+    from pwconvert.fidelity import on_policy
+    from pwconvert.rollout import run_episodes
+
+    visited = run_episodes(data.manifest.env, policy, seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
+    score = on_policy(data.actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], data.black_box.q_values)
+    return {**score, "reward": visited.return_stats()}
+
+
+def _reference_policy(model, data):
+    def act(obs):
+        reference, extras = data.black_box.act(obs, data.actions)
+        with torch.no_grad():
+            ours = model(torch.as_tensor(extras["latents"])).argmax(dim=1).numpy() + data.actions.space.start
+        return ours, {"reference": reference, "reference_outputs": extras["outputs"]}
+
+    return act
+
+
+def _case(data) -> dict:
+    from pwconvert.dagger import dagger, wrapper_policy
+    from pwconvert.rollout import run_episodes
+
+    config, splits = data.manifest.training, data.splits
+    seed = data.manifest.evaluation.seed
+    first = _train(data, config)
+    rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, splits, data.manifest, data.black_box, data.actions)
+    torch.set_num_threads(1)  # the same thread count for the authors' loop
+    started = time.perf_counter()
+    ref_model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, config.seed,
+                                   size=config.prototype_size, eval_rows=splits.val)
+    ref_seconds = time.perf_counter() - started
+    black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
+    return {
+        "states": int(len(data.latents)), "train": int(len(splits.train)), "test": int(len(splits.test)),
+        "black_box_reward": black_box.return_stats(),
+        "pwconvert_first_fit": {
+            "seconds": first.seconds, "epochs": len(first.history), "steps": first.steps, "stopped": first.stopped, "held_out": first.fidelity["test"],
+            "on_policy": _drive(wrapper_policy(first.model, data.black_box, data.actions), data, seed),
+        },
+        "pwconvert_dagger": {
+            "kept_round": rounds.kept, "rounds": rounds.rounds, "retrain_seconds": sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
+            "held_out": rounds.trained.fidelity["test"],
+            "on_policy": _drive(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data, seed),
+        },
+        "authors_loop": {
+            "seconds": ref_seconds, "epochs": REFERENCE_EPOCHS, "batch_size": 32,
+            "held_out": accuracy(ref_model, data.latents[splits.test], data.targets[splits.test]),
+            "on_policy": _drive(_reference_policy(ref_model, data), data, seed),
+        },
+    }
+
+
+def _train(data, config):
+    from pwconvert.train import train_pwnet
+
+    return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions)
+
+
+def _threads(data) -> dict:
+    """Seconds of the default fit with 1 and 2 torch threads, idle and beside one busy process (median of repeats)."""
+    from dataclasses import replace
+
+    result = {}
+    for load in ("idle", "one busy process"):
+        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
+        try:
+            time.sleep(0.5 if busy else 0)
+            for threads in (1, 2):
+                times = [_train(data, replace(data.manifest.training, threads=threads)).seconds for _ in range(THREAD_REPEATS)]
+                result[f"{load}, {threads} thread{'s' if threads > 1 else ''}"] = statistics.median(times)
+        finally:
+            if busy is not None:
+                busy.kill()
+                busy.wait()
+    return result
+
+
+def run() -> dict:
+    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES, "cases": {}}
+    with tempfile.TemporaryDirectory() as folder:
+        for name, (example, agent, manifest, agent_path) in _cases(Path(folder)).items():
+            print(name, "...", flush=True)
+            data = example_data(example, agent, manifest, agent_path)
+            results["cases"][name] = _case(data)
+            if name.startswith("LunarLander-v3, PPO"):
+                print("threads ...", flush=True)
+                results["threads"] = {"case": name, **_threads(data)}
+    return results
+
+
+def _pct(value: float) -> str:
+    return f"{100 * value:.2f}%"
+
+
+def _reward(stats: dict | None) -> str:
+    return "n/a" if stats is None else f"{stats['mean']:.1f} ± {stats['se']:.1f}"
+
+
+def report(r: dict) -> str:
+    m = r["machine"]
+    lines = [
+        "# Fidelity: pwconvert's default training and DAgger against the authors' loop",
+        "",
+        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with "
+        "`python benchmarks/bench_fidelity.py`. Same latents, split and prototypes for every trainer; each wrapper drives "
+        f"{r['episodes']} fresh episodes (wrap's evaluation seeds) and the black box labels every state it visits.",
+        "",
+        "| agent | trainer | training time | held-out accuracy | on-policy accuracy | within 1% of best value | reward (black box) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, c in r["cases"].items():
+        bb = _reward(c["black_box_reward"])
+        rows = [
+            ("authors' loop (batch 32, 100 epochs)", c["authors_loop"]["seconds"], c["authors_loop"]),
+            (f"pwconvert default fit ({c['pwconvert_first_fit']['epochs']} epochs, {c['pwconvert_first_fit']['stopped']})", c["pwconvert_first_fit"]["seconds"], c["pwconvert_first_fit"]),
+            (f"pwconvert + DAgger (kept round {c['pwconvert_dagger']['kept_round']})", c["pwconvert_first_fit"]["seconds"] + c["pwconvert_dagger"]["retrain_seconds"], c["pwconvert_dagger"]),
+        ]
+        for trainer, seconds, part in rows:
+            score = part["on_policy"]
+            tie = _pct(score["near_tie"]) if "near_tie" in score else "-"
+            lines.append(f"| {name} | {trainer} | {seconds:.1f} s | {_pct(part['held_out'])} | {_pct(score['value'])} | {tie} | {_reward(score['reward'])} ({bb}) |")
+    lines += ["", "Training-time ratio of the authors' loop to pwconvert's default fit (same latents, one thread each):", ""]
+    for name, c in r["cases"].items():
+        lines.append(f"- {name}: {c['authors_loop']['seconds'] / c['pwconvert_first_fit']['seconds']:.0f}x")
+    lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
+    for name, c in r["cases"].items():
+        path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])
+        lines.append(f"- {name}: {path}")
+    t = r["threads"]
+    lines += ["", f"## Training threads ({t['case']}, default fit, median of {THREAD_REPEATS})", "", "| machine | 1 thread | 2 threads |", "|---|---|---|"]
+    for load in ("idle", "one busy process"):
+        lines.append(f"| {load} | {t[f'{load}, 1 thread']:.2f} s | {t[f'{load}, 2 threads']:.2f} s |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    results = run()
+    (HERE / "fidelity.json").write_text(json.dumps(results, indent=2) + "\n")
+    (HERE / "FIDELITY.md").write_text(report(results))
+    print(f"wrote {HERE / 'fidelity.json'} and {HERE / 'FIDELITY.md'}")
+
+
+if __name__ == "__main__":
+    main()
