@@ -123,7 +123,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         f"latent z = {latent_text(meta['source_agent'])}, latent size {meta['source_agent']['latent_size']}",
         f"- data: {meta['data']['episodes']} episodes, {meta['data']['states']} states, seed {meta['data']['seed']}; "
         f"split by {meta['data']['split']['unit']}",
-        f"- training: {meta['training']['epochs']} epochs (best {meta['training']['best_epoch']}), batch {meta['training']['batch_size']}, "
+        f"- training: {training_text(meta['training'])}, batch {meta['training']['batch_size']}, "
         f"lr {meta['training']['lr']:g}, prototype size {meta['training']['prototype_size']}, seed {meta['training']['seed']}",
         f"- validate with `pwconvert validate {meta['name']}.pwnet`",
         "",
@@ -178,3 +178,11 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
         path = " → ".join(fidelity_text(r["value"], metric) for r in dagger["rounds"])
         rows.append((f"DAgger: on-policy {metric} per round (round {dagger['kept_round']} kept)", path))
     return rows
+
+
+def training_text(training: dict[str, Any]) -> str:
+    """`70 epochs (stopped: patience; best 55)`, and the DAgger setting."""
+    run = training.get("epochs_run", training.get("epochs"))
+    why = f"stopped: {training['stopped']}; " if training.get("stopped") else ""
+    dagger = f", then up to {training['dagger']} DAgger rounds" if training.get("dagger") else ""
+    return f"{run} epochs ({why}best {training['best_epoch']}){dagger}"

@@ -14,7 +14,7 @@ from typing import Any
 
 from PIL import Image
 
-from pwconvert.modelcard import FIDELITY_NOTE, describe_selection, fidelity_rows, latent_text
+from pwconvert.modelcard import FIDELITY_NOTE, describe_selection, fidelity_rows, latent_text, training_text
 
 _STYLE = """
 body { font: 15px/1.45 system-ui, sans-serif; color: #222; margin: 2rem auto; max-width: 1100px; padding: 0 1rem; }
@@ -84,6 +84,6 @@ prototypes, weighted by W', gives the action's score. The agent acts because the
 {calibration}
 <h2>Provenance</h2>
 <p>Black box sha256 <code>{e(source['sha256'])}</code>; {meta['data']['episodes']} episodes ({meta['data']['states']} states) of data,
-seed {meta['data']['seed']}; {meta['training']['epochs']} training epochs. Check the bundle with <code>pwconvert validate</code>.</p>
+seed {meta['data']['seed']}; training: {e(training_text(meta['training']))}. Check the bundle with <code>pwconvert validate</code>.</p>
 </body></html>
 """
