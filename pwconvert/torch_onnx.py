@@ -65,20 +65,6 @@ def _module_scopes(text: str) -> list[str]:
     return [str(s) for s in scopes[1:-1] if s] if isinstance(scopes, list) else []
 
 
-def module_of(node_name: str) -> str:
-    """The module path a node came from, from its exported name ('' for the top-level module's own ops).
-
-    The TorchScript exporter names a scripted module's nodes by child names (`/features/0/Gemm`) and a traced or
-    dynamo-exported one's by full paths (`/features/features.0/Gemm`); both give `features.0`.
-    """
-    if not node_name.startswith("/"):
-        return ""
-    path = ""
-    for part in node_name.split("/")[1:-1]:
-        path = part if not path or part.startswith(path + ".") else f"{path}.{part}"
-    return path
-
-
 def export_module(
     module: torch.nn.Module, example: torch.Tensor, input_name: str, output_names: Sequence[str]
 ) -> onnx.ModelProto:

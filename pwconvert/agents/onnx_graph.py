@@ -117,6 +117,20 @@ class LatentCandidate:
         return f"'{self.name}' ({' x '.join(map(str, self.shape)) or 'scalar'})"
 
 
+def module_of(node_name: str) -> str:
+    """The module path a node came from, from its exported name ('' for the top-level module's own ops).
+
+    The TorchScript exporter names a scripted module's nodes by child names (`/features/0/Gemm`) and a traced or
+    dynamo-exported one's by full paths (`/features/features.0/Gemm`); both give `features.0`.
+    """
+    if not node_name.startswith("/"):
+        return ""
+    path = ""
+    for part in node_name.split("/")[1:-1]:
+        path = part if not path or part.startswith(path + ".") else f"{path}.{part}"
+    return path
+
+
 def _consumers(model: onnx.ModelProto) -> dict[str, list[onnx.NodeProto]]:
     consumers: dict[str, list[onnx.NodeProto]] = {}
     for node in model.graph.node:
@@ -127,8 +141,6 @@ def _consumers(model: onnx.ModelProto) -> dict[str, list[onnx.NodeProto]]:
 
 def latent_candidates(model: onnx.ModelProto) -> list[LatentCandidate]:
     """Every module of the agent with exactly one output tensor, in graph order (module paths from node names)."""
-    from pwconvert.torch_onnx import module_of
-
     inferred = onnx.shape_inference.infer_shapes(model)
     consumers = _consumers(model)
     graph_outputs = {o.name for o in model.graph.output}
