@@ -57,3 +57,25 @@ def train(name: str, folder: Path) -> Zoo:
     path = folder / f"{name}.zip"
     model.save(path)
     return Zoo(path, env_id, algorithm, policy)
+
+
+def rewrite_zip(source: Path, target: Path, change) -> Path:
+    """Copy an SB3 zip, passing each member's bytes through `change(name, content)`."""
+    import zipfile
+
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.namelist():
+            new.writestr(item, change(item, old.read(item)))
+    return target
+
+
+def evil_pickle(marker: Path) -> bytes:
+    """A pickle that creates `marker` when (and only when) it is unpickled."""
+    import os
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    return pickle.dumps(Evil())

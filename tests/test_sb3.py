@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import base64
 import json
-import os
-import pickle
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import quick_manifest
-from sb3_zoo import SPECS, WRAPPERS
+from sb3_zoo import SPECS, WRAPPERS, evil_pickle, rewrite_zip
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box
@@ -110,31 +107,13 @@ def test_wrap_then_validate(name: str, sb3_zoo, tmp_path: Path) -> None:
         assert meta["action_map"] == {"type": "affine+clip", "squash_of_black_box": "tanh", "offset": [0.0], "scale": [2.0]}
 
 
-def _rewrite_zip(source: Path, target: Path, change) -> Path:
-    """Copy an SB3 zip, passing each member's bytes through `change(name, content)`."""
-    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
-        for item in old.namelist():
-            new.writestr(item, change(item, old.read(item)))
-    return target
-
-
-def _evil(marker: Path) -> bytes:
-    """A pickle that creates `marker` when (and only when) it is unpickled."""
-
-    class Evil:
-        def __reduce__(self):
-            return (os.system, (f"touch {marker}",))
-
-    return pickle.dumps(Evil())
-
-
 def test_a_zip_with_malicious_pickles_is_read_without_running_them(sb3_zoo, tmp_path: Path) -> None:
     zoo = sb3_zoo("ppo")
     marker = tmp_path / "pwned"
-    payload = base64.b64encode(_evil(marker)).decode()
+    payload = base64.b64encode(evil_pickle(marker)).decode()
     # the payload is live: unpickling it in another process creates the marker
     probe = tmp_path / "probe"
-    subprocess.run([sys.executable, "-c", f"import pickle, base64; pickle.loads(base64.b64decode('{base64.b64encode(_evil(probe)).decode()}'))"], check=True)
+    subprocess.run([sys.executable, "-c", f"import pickle, base64; pickle.loads(base64.b64decode('{base64.b64encode(evil_pickle(probe)).decode()}'))"], check=True)
     assert probe.exists()
 
     def poison_all_pickles(item: str, content: bytes) -> bytes:
@@ -144,15 +123,15 @@ def test_a_zip_with_malicious_pickles_is_read_without_running_them(sb3_zoo, tmp_
                 if isinstance(value, dict) and ":serialized:" in value:
                     value[":serialized:"] = payload
             return json.dumps(data).encode()
-        return _evil(marker) if item in ("pytorch_variables.pth", "policy.optimizer.pth") else content
+        return evil_pickle(marker) if item in ("pytorch_variables.pth", "policy.optimizer.pth") else content
 
-    evil_zip = _rewrite_zip(zoo.path, tmp_path / "evil.zip", poison_all_pickles)
+    evil_zip = rewrite_zip(zoo.path, tmp_path / "evil.zip", poison_all_pickles)
     spec = EnvSpec("CartPole-v1")
     black_box = load_black_box(evil_zip, AgentSpec(), spaces_of(make_env(spec), spec)[0])
     assert black_box.head.name == "action_net"
     assert not marker.exists()
 
-    poisoned = _rewrite_zip(zoo.path, tmp_path / "poisoned.zip", lambda item, content: _evil(marker) if item == "policy.pth" else content)
+    poisoned = rewrite_zip(zoo.path, tmp_path / "poisoned.zip", lambda item, content: evil_pickle(marker) if item == "policy.pth" else content)
     with pytest.raises(AgentError, match="policy.pth is not a plain state dict"):
         load_black_box(poisoned, AgentSpec(), None)
     assert not marker.exists()
@@ -181,7 +160,7 @@ def test_vecnormalize_statistics_join_the_graph(tmp_path: Path) -> None:
     assert not np.allclose(without, theirs, atol=1e-3)  # the statistics matter
 
     marker = tmp_path / "pwned"
-    (tmp_path / "evil.pkl").write_bytes(_evil(marker))
+    (tmp_path / "evil.pkl").write_bytes(evil_pickle(marker))
     with pytest.raises(AgentError, match="no observation statistics"):
         load_black_box(tmp_path / "ppo.zip", AgentSpec(), observation, vecnormalize=tmp_path / "evil.pkl")
     assert not marker.exists()
@@ -205,7 +184,7 @@ def test_unsupported_policies_are_explained(sb3_zoo, tmp_path: Path) -> None:
         data["policy_class"]["__module__"] = "sb3_contrib.ppo_recurrent.policies"
         return json.dumps(data).encode()
 
-    custom = _rewrite_zip(zoo.path, tmp_path / "custom.zip", other_library)
+    custom = rewrite_zip(zoo.path, tmp_path / "custom.zip", other_library)
     with pytest.raises(AgentError, match="sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3"):
         load_black_box(custom, AgentSpec(), None)
 

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import pickle
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from sb3_zoo import evil_pickle, rewrite_zip
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box
@@ -112,24 +111,6 @@ def test_tqc_reproduces_predict(contrib_zoo) -> None:
     _check_reproduces(black_box, model, env_id)
 
 
-def _rewrite_zip(source: Path, target: Path, change) -> Path:
-    """Copy a zip, passing each member's bytes through `change(name, content)`."""
-    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
-        for item in old.namelist():
-            new.writestr(item, change(item, old.read(item)))
-    return target
-
-
-def _evil(marker: Path) -> bytes:
-    """A pickle that creates `marker` when (and only when) it is unpickled."""
-
-    class Evil:
-        def __reduce__(self):
-            return (os.system, (f"touch {marker}",))
-
-    return pickle.dumps(Evil())
-
-
 def _refuse(*args, **kwargs):
     raise AssertionError("pwconvert unpickled something of an SB3 zip")
 
@@ -141,7 +122,7 @@ def test_zips_load_without_unpickling(name: str, contrib_zoo, tmp_path: Path, mo
 
     model, path, env_id = contrib_zoo(name)
     marker = tmp_path / "pwned"
-    payload = base64.b64encode(_evil(marker)).decode()
+    payload = base64.b64encode(evil_pickle(marker)).decode()
 
     def poison_all_pickles(item: str, content: bytes) -> bytes:
         if item == "data":
@@ -153,9 +134,9 @@ def test_zips_load_without_unpickling(name: str, contrib_zoo, tmp_path: Path, mo
                     poisoned += 1
             assert poisoned >= 3  # policy_class, spaces, policy_kwargs, ...
             return json.dumps(data).encode()
-        return _evil(marker) if item.endswith(".pth") and item != "policy.pth" else content
+        return evil_pickle(marker) if item.endswith(".pth") and item != "policy.pth" else content
 
-    evil_zip = _rewrite_zip(path, tmp_path / "evil.zip", poison_all_pickles)
+    evil_zip = rewrite_zip(path, tmp_path / "evil.zip", poison_all_pickles)
     for module, attr in ((pickle, "loads"), (pickle, "load"), (cloudpickle, "loads"), (cloudpickle, "load"),
                          (save_util, "load_from_zip_file"), (save_util, "json_to_data")):
         monkeypatch.setattr(module, attr, _refuse)
@@ -177,7 +158,7 @@ def test_unsupported_policies_list_qrdqn_and_tqc(contrib_zoo, tmp_path: Path) ->
         data["policy_class"]["__module__"] = "sb3_contrib.ppo_recurrent.policies"
         return json.dumps(data).encode()
 
-    other = _rewrite_zip(path, tmp_path / "recurrent.zip", recurrent)
+    other = rewrite_zip(path, tmp_path / "recurrent.zip", recurrent)
     with pytest.raises(AgentError, match=r"sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3.*QR-DQN and TQC"):
         load_black_box(other, AgentSpec(), None)
 
@@ -192,7 +173,7 @@ def test_qrdqn_quantile_count_must_match_the_weights(contrib_zoo, tmp_path: Path
         data["policy_kwargs"]["n_quantiles"] = 7
         return json.dumps(data).encode()
 
-    wrong = _rewrite_zip(path, tmp_path / "seven.zip", seven_quantiles)
+    wrong = rewrite_zip(path, tmp_path / "seven.zip", seven_quantiles)
     with pytest.raises(AgentError, match="declare 7 quantiles, but quantile_net.quantile_net.4 has 20 outputs for 2 actions"):
         load_black_box(wrong, AgentSpec(), None)
 
