@@ -142,87 +142,72 @@ def train_pwnet(
     epoch best on validation is kept. `start` continues from trained heads (DAgger rounds).
     """
     with _threads(config.threads):
-        return _train(prototype_latents, weights, activations, latents, targets, splits, config, actions, show_progress, start)
-
-
-def _train(
-    prototype_latents: np.ndarray,
-    weights: np.ndarray,
-    activations: tuple[str, ...],
-    latents: np.ndarray,
-    targets: np.ndarray,
-    splits: Splits,
-    config: TrainingConfig,
-    actions: ActionMap,
-    show_progress: bool,
-    start: PWNet | None,
-) -> TrainResult:
-    started = time.perf_counter()
-    torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
-    if start is not None:
-        model.heads.load_state_dict(start.heads.state_dict())
-    optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
-    schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
-    z = torch.as_tensor(latents, dtype=torch.float32)
-    y = torch.as_tensor(targets)
-    z_train, y_train = z[splits.train], y[splits.train]
-    z_val, y_val = z[splits.val], y[splits.val]
-    discrete = actions.space.discrete
-    metric = "accuracy" if discrete else "mse"
-    history: list[dict[str, float]] = []
-    best_score, best_epoch, best_state = None, 0, None
-    best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
-    total_epochs = config.epochs or max(1, -(-config.max_steps // max(1, -(-len(z_train) // config.batch_size))))
-    with Progress("training", total=total_epochs, enabled=show_progress) as bar:
-        while not stopped:
-            epoch += 1
-            model.train()
-            epoch_started = time.perf_counter()
-            order = torch.randperm(len(z_train), generator=generator)
-            total = 0.0
-            for batch in order.split(config.batch_size):
-                values, _ = model(z_train[batch])
-                loss = _loss(model, values, y_train[batch], discrete)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                total += loss.item() * len(batch)
-                steps += 1
+        started = time.perf_counter()
+        torch.manual_seed(config.seed)
+        generator = torch.Generator().manual_seed(config.seed)
+        model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
+        if start is not None:
+            model.heads.load_state_dict(start.heads.state_dict())
+        optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
+        schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+        z = torch.as_tensor(latents, dtype=torch.float32)
+        y = torch.as_tensor(targets)
+        z_train, y_train = z[splits.train], y[splits.train]
+        z_val, y_val = z[splits.val], y[splits.val]
+        discrete = actions.space.discrete
+        metric = "accuracy" if discrete else "mse"
+        history: list[dict[str, float]] = []
+        best_score, best_epoch, best_state = None, 0, None
+        best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
+        total_epochs = config.epochs or max(1, -(-config.max_steps // max(1, -(-len(z_train) // config.batch_size))))
+        with Progress("training", total=total_epochs, enabled=show_progress) as bar:
+            while not stopped:
+                epoch += 1
+                model.train()
+                epoch_started = time.perf_counter()
+                order = torch.randperm(len(z_train), generator=generator)
+                total = 0.0
+                for batch in order.split(config.batch_size):
+                    values, _ = model(z_train[batch])
+                    loss = _loss(model, values, y_train[batch], discrete)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    total += loss.item() * len(batch)
+                    steps += 1
+                    if steps >= config.max_steps:
+                        break
+                schedule.step()
+                model.eval()
+                entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train)), "seconds": time.perf_counter() - epoch_started}
+                status = f"loss {entry['train_loss']:.4f}"
+                watched = entry["train_loss"]
+                if len(z_val):
+                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
+                    status += f"  val {metric} {entry['val_' + metric]:.4f}"
+                    watched = entry["val_loss"]
+                    if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
+                        best_score, best_epoch = (entry["val_" + metric], entry["val_loss"]), epoch
+                        best_state = copy.deepcopy(model.heads.state_dict())
+                since = 0 if watched < best_loss * (1 - IMPROVEMENT) else since + 1
+                best_loss = min(best_loss, watched)
+                history.append(entry)
+                bar.advance(1, status=status)
+                if config.epochs is not None:
+                    stopped = "epochs" if epoch >= config.epochs else ""
+                elif since >= config.patience:
+                    stopped = "patience"
                 if steps >= config.max_steps:
-                    break
-            schedule.step()
-            model.eval()
-            entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train)), "seconds": time.perf_counter() - epoch_started}
-            status = f"loss {entry['train_loss']:.4f}"
-            watched = entry["train_loss"]
-            if len(z_val):
-                entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
-                status += f"  val {metric} {entry['val_' + metric]:.4f}"
-                watched = entry["val_loss"]
-                if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
-                    best_score, best_epoch = (entry["val_" + metric], entry["val_loss"]), epoch
-                    best_state = copy.deepcopy(model.heads.state_dict())
-            since = 0 if watched < best_loss * (1 - IMPROVEMENT) else since + 1
-            best_loss = min(best_loss, watched)
-            history.append(entry)
-            bar.advance(1, status=status)
-            if config.epochs is not None:
-                stopped = "epochs" if epoch >= config.epochs else ""
-            elif since >= config.patience:
-                stopped = "patience"
-            if steps >= config.max_steps:
-                stopped = "max_steps"
-            elif config.max_seconds is not None and time.perf_counter() - started >= config.max_seconds:
-                stopped = "max_seconds"
-    if best_state is not None:
-        model.heads.load_state_dict(best_state)
-    else:
-        best_epoch = epoch
-    model.eval()
-    model.cache_prototypes()
-    scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
-    if len(z_val):
-        scores["val"] = fidelity(model, z_val, y_val, actions)[0]
-    return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped)
+                    stopped = "max_steps"
+                elif config.max_seconds is not None and time.perf_counter() - started >= config.max_seconds:
+                    stopped = "max_seconds"
+        if best_state is not None:
+            model.heads.load_state_dict(best_state)
+        else:
+            best_epoch = epoch
+        model.eval()
+        model.cache_prototypes()
+        scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
+        if len(z_val):
+            scores["val"] = fidelity(model, z_val, y_val, actions)[0]
+        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped)

@@ -179,7 +179,7 @@ def split_agent(model: onnx.ModelProto, head_name: str | None, latent_name: str 
     if latent_name is not None:
         if head_name is not None:
             raise AgentError(f"{path}: the manifest gives both agent.head ('{head_name}') and agent.latent ('{latent_name}'); give one: agent.latent for any agent, agent.head for one whose output is a final linear layer.")
-        tensor = find_latent(model, latent_name)
+        tensor = find_latent(model, latent_name, candidates)
         if tensor is None:
             raise AgentError(f"{path}: agent.latent is '{latent_name}', which is not a layer of this agent. Layers whose output can be the latent: {candidate_list(candidates)}. Set agent.latent to one of them.")
         if tensor == model.graph.output[0].name:

@@ -144,10 +144,11 @@ def latent_candidates(model: onnx.ModelProto) -> list[LatentCandidate]:
     inferred = onnx.shape_inference.infer_shapes(model)
     consumers = _consumers(model)
     graph_outputs = {o.name for o in model.graph.output}
-    inside = lambda module, node: module_of(node.name) == module or module_of(node.name).startswith(module + ".")  # noqa: E731
+    paths = {node.name: module_of(node.name) for node in model.graph.node}
+    inside = lambda module, node: paths[node.name] == module or paths[node.name].startswith(module + ".")  # noqa: E731
     leaving: dict[str, list[str]] = {}
     for node in model.graph.node:
-        path = module_of(node.name)
+        path = paths[node.name]
         prefixes = [".".join(path.split(".")[: k + 1]) for k in range(len(path.split(".")))] if path else []
         for module in prefixes:
             for tensor in node.output:
@@ -192,9 +193,10 @@ def suggest_latent(model: onnx.ModelProto, candidates: list[LatentCandidate], la
     return max(usable, key=lambda c: (order[c.tensor], -len(c.name)), default=None)
 
 
-def find_latent(model: onnx.ModelProto, name: str) -> str | None:
-    """The tensor `agent.latent` names: a module's single output, or (ONNX agents) a tensor or node name."""
-    for candidate in latent_candidates(model):
+def find_latent(model: onnx.ModelProto, name: str, candidates: list[LatentCandidate]) -> str | None:
+    """The tensor `agent.latent` names: a module's single output (one of `candidates`), or (ONNX agents) a tensor or
+    node name."""
+    for candidate in candidates:
         if candidate.name == name:
             return candidate.tensor
     for node in model.graph.node:
