@@ -1,11 +1,22 @@
 """pwconvert: wrap a trained RL agent in a Prototype-Wrapper Network and export an interpretable ONNX bundle.
 
-Kept import-light on purpose: `pwconvert.runtime` must load with numpy and onnxruntime alone.
+The public API, one name per stage a program calls (the CLI calls the same functions):
+
+    from pwconvert import wrap, validate_bundle, evaluate_bundle, Bundle
+    result = wrap("agent.pt", "manifest.yaml", "out/")       # -> WrapResult; raises PWConvertError, writes nothing
+    report = validate_bundle(result.bundle)                  # -> Report (report.passed, report.text())
+    bundle = Bundle.load(result.bundle)                      # the app runtime: numpy and onnxruntime only
+    action = bundle.act(obs); why = bundle.explain(obs)
+
+Names are imported on first use, so `import pwconvert` (and `pwconvert.runtime`) stays light: an app that uses only
+`Bundle` never loads torch. docs/ARCHITECTURE.md walks through the modules.
 """
 
 from __future__ import annotations
 
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 try:
     __version__ = version("pwconvert")
@@ -15,3 +26,22 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST_FORMAT_VERSION = 1
 
+_PUBLIC = {
+    "wrap": "pwconvert.pipeline.wrap",
+    "WrapResult": "pwconvert.pipeline.wrap",
+    "validate_bundle": "pwconvert.pipeline.validate",
+    "evaluate_bundle": "pwconvert.pipeline.evaluate",
+    "compare": "pwconvert.baselines.compare",
+    "load_manifest": "pwconvert.manifest",
+    "load_black_box": "pwconvert.agents",
+    "Bundle": "pwconvert.runtime",
+    "Explanation": "pwconvert.runtime",
+    "PWConvertError": "pwconvert.errors",
+}
+__all__ = ["BUNDLE_FORMAT_VERSION", "MANIFEST_FORMAT_VERSION", "__version__", *_PUBLIC]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'pwconvert' has no attribute '{name}'")
+    return getattr(import_module(_PUBLIC[name]), name)

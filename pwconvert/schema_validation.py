@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import difflib
 import json
-from functools import lru_cache
+from functools import cache
 from importlib.resources import files
 from typing import Any
 
@@ -12,7 +12,7 @@ import jsonschema
 from referencing import Registry, Resource
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict[str, Any]:
     """The schema `schemas/NAME.schema.json`, as shipped inside the installed package."""
     return json.loads(files("pwconvert").joinpath("schemas", f"{name}.schema.json").read_text())
@@ -60,7 +60,7 @@ def _describe(error: jsonschema.ValidationError) -> str:
     return f"{where}: {error.message}"
 
 
-@lru_cache(maxsize=None)
+@cache
 def _registry() -> Registry:
     """Every shipped schema under its $id, so one schema can $ref another (bundle -> evaluation)."""
     schemas = [json.loads(p.read_text()) for p in files("pwconvert").joinpath("schemas").iterdir() if p.name.endswith(".schema.json")]

@@ -41,7 +41,7 @@ class ObservationSpace:
         return {"type": "box", "shape": list(self.shape), "dtype": self.dtype, "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "ObservationSpace":
+    def from_json(cls, data: dict[str, Any]) -> ObservationSpace:
         shape = tuple(data["shape"])
         low, high = _bounds_from_json(data["low"], -np.inf, shape), _bounds_from_json(data["high"], np.inf, shape)
         return cls(shape, low, high, data.get("dtype", "float32"))
@@ -67,7 +67,7 @@ class ActionSpace:
         return {"type": "box", "shape": [self.size], "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "ActionSpace":
+    def from_json(cls, data: dict[str, Any]) -> ActionSpace:
         if data["type"] == "discrete":
             return cls("discrete", int(data["n"]), start=int(data.get("start", 0)))
         size = int(data["shape"][0])

@@ -74,7 +74,7 @@ def sb3_zoo(tmp_path_factory: pytest.TempPathFactory):
 @pytest.fixture(scope="session")
 def example_wrap(tmp_path_factory: pytest.TempPathFactory):
     """The README's main job: the example agent wrapped with its own manifest, unchanged (library call)."""
-    from pwconvert.wrap import wrap
+    from pwconvert.pipeline.wrap import wrap
 
     out = tmp_path_factory.mktemp("example")
     return wrap(EXAMPLE_AGENT, EXAMPLE_MANIFEST, out)
@@ -83,7 +83,7 @@ def example_wrap(tmp_path_factory: pytest.TempPathFactory):
 @pytest.fixture(scope="session")
 def lunarlander_wrap(tmp_path_factory: pytest.TempPathFactory):
     """The stable-baselines3 LunarLander example wrapped with its own manifest."""
-    from pwconvert.wrap import wrap
+    from pwconvert.pipeline.wrap import wrap
 
     return wrap(LUNARLANDER / "agent.zip", LUNARLANDER / "manifest.yaml", tmp_path_factory.mktemp("lunarlander"))
 

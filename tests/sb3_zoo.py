@@ -48,8 +48,8 @@ def train(name: str, folder: Path) -> Zoo:
     options = dict(options)
     if "policy_kwargs" in options and isinstance(options["policy_kwargs"].get("activation_fn"), str):
         options["policy_kwargs"] = {**options["policy_kwargs"], "activation_fn": getattr(torch.nn, options["policy_kwargs"]["activation_fn"])}
-    from pwconvert.envs import make_env
     from pwconvert.manifest import EnvSpec
+    from pwconvert.pipeline.envs import make_env
 
     env = make_env(EnvSpec(env_id, wrappers=WRAPPERS.get(name, ())))
     model = getattr(sb3, algorithm)(policy, env, seed=0, verbose=0, **options)

@@ -21,7 +21,7 @@ from pwconvert.agents import SUPPORTED, detect_format, load_black_box
 from pwconvert.agents.onnx_graph import extract_encoder, final_linear, linear_layers
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
-from pwconvert.runtime import make_session
+from pwconvert.runtime.sessions import make_session
 from pwconvert.spaces import ObservationSpace
 
 OBS4 = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf, np.float32))
@@ -240,7 +240,7 @@ def test_linear_layers_in_hand_built_graphs() -> None:
         2,
     )
     layers = linear_layers(model)
-    assert [(l.name, l.shape) for l in layers] == [("enc", "3 -> 5"), ("pi", "5 -> 2")]
+    assert [(layer.name, layer.shape) for layer in layers] == [("enc", "3 -> 5"), ("pi", "5 -> 2")]
     head = final_linear(model)
     assert head is not None and head.name == "pi"
     np.testing.assert_array_equal(head.weight, w2.T)
@@ -248,3 +248,10 @@ def test_linear_layers_in_hand_built_graphs() -> None:
     z = make_session(extract_encoder(model, head.input).SerializeToString()).run(None, {"obs": x})[0]
     np.testing.assert_allclose(z, np.maximum(x @ w1 + b1, 0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(z @ head.weight.T + head.bias, make_session(model.SerializeToString()).run(None, {"obs": x})[0], rtol=1e-5, atol=1e-5)
+
+
+def test_the_schema_lists_exactly_the_registered_formats() -> None:
+    import json
+
+    schema = json.loads((Path(__file__).parent.parent / "schemas" / "manifest.schema.json").read_text())
+    assert sorted(schema["properties"]["agent"]["properties"]["format"]["enum"]) == sorted(["auto", *SUPPORTED])

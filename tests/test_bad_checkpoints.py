@@ -20,7 +20,7 @@ from conftest import EXAMPLE, EXAMPLE_AGENT, quick_manifest
 from torch import nn
 from typer.testing import CliRunner
 
-from pwconvert.cli import app
+from pwconvert.cli.app import app
 
 runner = CliRunner()
 CUTS = (0.0, 0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99)
@@ -220,8 +220,8 @@ def test_a_bundle_carrying_pickles_is_never_unpickled(bundle_copy: Path, tmp_pat
     """Object arrays in a bundle's .npy / .npz files are refused, even after re-sealing bundle.json."""
     from test_validate import _rehash
 
+    from pwconvert.pipeline.validate import validate_bundle
     from pwconvert.runtime import Bundle
-    from pwconvert.validate import validate_bundle
 
     marker = tmp_path / "pwned"
     state = next((bundle_copy / "prototypes").glob("*.npy"))

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from pwconvert.cli import app
+from pwconvert.cli.app import app
 
 runner = CliRunner()
 EXAMPLES_PER_KIND = 100

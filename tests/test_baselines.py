@@ -8,20 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
 from torch import nn
 from typer.testing import CliRunner
 
-from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
 from pwconvert.agents import load_black_box
 from pwconvert.baselines import METHODS, Setting
 from pwconvert.baselines.kmeans import fit_kmeans
 from pwconvert.baselines.pwnet_star import fit_pwnet_star
 from pwconvert.baselines.viper import fit_viper, tree_policy
-from pwconvert.cli import app
-from pwconvert.envs import make_env, spaces_of
+from pwconvert.cli.app import app
 from pwconvert.manifest import load_manifest
-from pwconvert.rollout import run_episodes
-from pwconvert.train import split_rows
+from pwconvert.pipeline.collect import run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
+from pwconvert.pipeline.train import split_rows
 
 runner = CliRunner()
 

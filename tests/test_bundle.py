@@ -8,9 +8,9 @@ import pytest
 from onnx import TensorProto, helper
 from PIL import Image
 
-from pwconvert.bundle import BundleContents, file_hashes, slug, write_bundle
 from pwconvert.errors import BundleError
-from pwconvert.runtime import sha256_file
+from pwconvert.pipeline.package import BundleContents, slug, write_bundle
+from pwconvert.runtime.integrity import file_hashes, sha256_file
 
 
 class Boom(RuntimeError):

@@ -10,7 +10,7 @@ import pytest
 from conftest import EXAMPLE_AGENT, EXAMPLE_MANIFEST, quick_manifest
 from typer.testing import CliRunner
 
-from pwconvert.cli import app
+from pwconvert.cli.app import app
 from pwconvert.errors import ExportError
 
 runner = CliRunner()
@@ -19,9 +19,9 @@ runner = CliRunner()
 def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
     """The README's main job, then the bundle in onnxruntime against the black box on 30 seeded episodes."""
     from pwconvert.agents import load_black_box
-    from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import load_manifest
-    from pwconvert.rollout import run_episodes
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.envs import make_env, spaces_of
     from pwconvert.runtime import Bundle
 
     result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(EXAMPLE_MANIFEST), "-o", str(tmp_path)])
@@ -78,7 +78,6 @@ def test_inspect_a_state_dict_and_an_onnx_file(tmp_path: Path) -> None:
 def _example_agent_as(kind: str, folder: Path) -> tuple[Path, dict]:
     """The trained example agent re-saved in another format, with the manifest's agent section for it."""
     import torch
-
     from train_agent import CartPoleActor  # examples/cartpole, on sys.path for these tests
 
     actor = CartPoleActor()
@@ -137,7 +136,7 @@ def test_bad_manifest_is_one_paragraph_and_exit_2(tmp_path: Path) -> None:
 
 
 def test_failure_late_in_the_pipeline_leaves_no_bundle(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import pwconvert.wrap as wrap_module
+    import pwconvert.pipeline.wrap as wrap_module
 
     def broken(*args, **kwargs):
         raise ExportError("the ONNX graph does not reproduce the torch wrapper (injected)")
@@ -202,3 +201,133 @@ def test_continuous_actions_end_to_end(tmp_path: Path) -> None:
     assert actions.shape == (2, 1) and actions.dtype == np.float32 and np.all(np.abs(actions) <= 2.0)
     why = bundle.explain(far[0])
     assert len(why.deciding) == 1 and why.deciding[0].action == 0
+
+
+def _text(result, stream: str = "output") -> str:
+    """The command's output (stdout and stderr; or one of them) as one line: rich wraps tables and long paths."""
+    return " ".join(getattr(result, stream).split())
+
+
+def test_the_parent_of_a_bundle_is_refused_with_the_bundle_it_holds(example_wrap, tmp_path: Path) -> None:
+    """`wrap -o out/` then `validate out/` (issue 14): exit 2, one paragraph naming out/NAME.pwnet, no FAIL lines."""
+    bundle = example_wrap.bundle
+    before = (bundle / "bundle.json").read_text()
+    for args in (["validate", str(bundle.parent)], ["evaluate", str(bundle.parent), "--episodes", "1"],
+                 ["explain", str(bundle.parent), "--episode", "-o", str(tmp_path / "e.gif")]):
+        result = runner.invoke(app, args)
+        text = _text(result)
+        assert result.exit_code == 2, (args, result.output)
+        assert f"did you mean {bundle}?" in text and "not a pwconvert bundle" in text, text
+        assert "FAIL" not in text and "Errno" not in text and "Traceback" not in text
+        assert result.output.count("error:") == 1
+    assert (bundle / "bundle.json").read_text() == before and not (tmp_path / "e.gif").exists()
+    inside = runner.invoke(app, ["validate", str(bundle / "model.onnx")])
+    assert inside.exit_code == 2 and f"did you mean {bundle}?" in _text(inside)
+
+
+def test_a_bundle_given_as_the_agent_is_named_with_its_source(example_wrap, tmp_path: Path) -> None:
+    """A bundle directory or its model.onnx as AGENT (or --agent): not "not found" or "ArgMax" but what to pass."""
+    import shutil
+
+    bundle = example_wrap.bundle
+    manifest = quick_manifest(tmp_path / "m.yaml")
+    loose = tmp_path / "model.onnx"  # a copy away from its bundle.json
+    shutil.copy(bundle / "model.onnx", loose)
+    cases = [
+        ["wrap", str(bundle), str(manifest), "-o", str(tmp_path / "out"), "--no-progress"],
+        ["wrap", str(bundle / "model.onnx"), str(manifest), "-o", str(tmp_path / "out"), "--no-progress"],
+        ["inspect", str(bundle)],
+        ["inspect", str(bundle / "model.onnx")],
+        ["validate", str(bundle), "--agent", str(bundle)],
+        ["validate", str(bundle), "--agent", str(bundle / "model.onnx")],
+        ["evaluate", str(bundle), "--agent", str(bundle / "model.onnx"), "--no-record"],
+    ]
+    for args in cases:
+        result = runner.invoke(app, args)
+        text = _text(result)
+        assert result.exit_code == 2, (args, result.output)
+        assert "pwconvert bundle" in text and "not an agent" in text, text
+        assert "source_agent.file 'agent.pt'" in text, text  # bundle.json records which checkpoint it was made from
+        assert "not found" not in text and "ArgMax" not in text and "FAIL" not in text
+    assert not (tmp_path / "out").exists()
+    result = runner.invoke(app, ["inspect", str(loose)])
+    assert result.exit_code == 2 and "pwconvert bundle's model.onnx, not an agent" in _text(result)
+    assert "source_agent" in _text(result)
+
+
+def test_swapped_agent_and_manifest_are_pointed_out(tmp_path: Path) -> None:
+    manifest = quick_manifest(tmp_path / "m.yaml")
+    for command, option in (("wrap", ["-o", str(tmp_path / "out")]), ("compare", ["--runs", "1"])):
+        result = runner.invoke(app, [command, str(manifest), str(EXAMPLE_AGENT), *option])
+        text = _text(result)
+        assert result.exit_code == 2, result.output
+        assert "AGENT and MANIFEST look swapped" in text and f"run pwconvert {command} {EXAMPLE_AGENT} {manifest}" in text, text
+        assert "not a text file" not in text and "Traceback" not in text
+    assert not (tmp_path / "out").exists()
+    as_agent = runner.invoke(app, ["inspect", str(manifest)])
+    assert as_agent.exit_code == 2 and "this is a pwconvert manifest" in _text(as_agent)
+
+
+def test_evaluate_says_what_it_rewrote_in_the_bundle(bundle_copy: Path) -> None:
+    recorded = runner.invoke(app, ["evaluate", str(bundle_copy), "--episodes", "2", "--json"])
+    assert recorded.exit_code == 0, recorded.output
+    assert json.loads(recorded.stdout)["episodes"] == 2  # the line is on stderr: stdout stays one JSON document
+    line = _text(recorded, "stderr")
+    assert f"updated {bundle_copy}" in line and all(name in line for name in ("bundle.json", "README.md", "report.html", "--no-record"))
+    before = {p: p.read_bytes() for p in bundle_copy.rglob("*") if p.is_file()}
+    untouched = runner.invoke(app, ["evaluate", str(bundle_copy), "--episodes", "2", "--no-record"])
+    assert untouched.exit_code == 0 and "updated" not in untouched.output
+    assert {p: p.read_bytes() for p in bundle_copy.rglob("*") if p.is_file()} == before
+
+
+def test_long_steps_show_progress_only_on_a_terminal(example_wrap, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """explain --episode and validate --agent show bars on stderr when it is a terminal, and nothing otherwise."""
+    import pwconvert.cli.app as cli
+
+    bundle = example_wrap.bundle
+    replay = ["explain", str(bundle), "--episode", "--max-steps", "3", "-o", str(tmp_path / "e.gif")]
+    check = ["validate", str(bundle), "--agent", str(EXAMPLE_AGENT), "--episodes", "2"]
+    for args in (replay, check):  # CliRunner's stderr is not a terminal: no progress
+        quiet = runner.invoke(app, args)
+        assert quiet.exit_code == 0, quiet.output
+        assert quiet.stderr == "" and "━" not in quiet.output and "loading the agent" not in quiet.output
+    monkeypatch.setattr(cli, "_show_progress", lambda enabled: enabled)  # as if stderr were a terminal
+    shown = runner.invoke(app, replay)
+    assert shown.exit_code == 0, shown.output
+    assert "episode" in shown.stderr and "writing GIF" in shown.stderr and "3/3" in shown.stderr and "return" in shown.stderr
+    assert "━" not in shown.stdout and (tmp_path / "e.gif").is_file() and not list(tmp_path.glob(".*.partial"))
+    shown = runner.invoke(app, check)
+    assert shown.exit_code == 0, shown.output
+    assert "loading the agent" in shown.stderr and "episodes" in shown.stderr and "2/2" in shown.stderr
+    for args in (replay, check):
+        off = runner.invoke(app, [*args, "--no-progress"])
+        assert off.exit_code == 0 and off.stderr == "", off.output
+
+
+def test_wrap_shows_the_load_and_export_stages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pwconvert.cli.app as cli
+
+    monkeypatch.setattr(cli, "_show_progress", lambda enabled: enabled)
+    manifest = quick_manifest(tmp_path / "m.yaml", data={"episodes": 3, "seed": 0}, evaluation={"episodes": 0},
+                              training={"prototype_size": 8, "epochs": 1, "batch_size": 256, "seed": 0, "dagger": 0})
+    result = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    for stage in ("loading the agent", "collecting", "training", "exporting"):
+        assert stage in result.stderr, stage
+    assert "done loading the agent" in result.stderr and "done exporting" in result.stderr
+    assert "loading the agent" not in result.stdout and "collecting" not in result.stdout
+
+
+@pytest.mark.parametrize("command", [[], ["wrap"], ["validate"], ["evaluate"], ["compare"], ["init"], ["explain"], ["inspect"]])
+def test_help_shows_flags_without_a_metavar_and_arguments_in_capitals(command: list[str]) -> None:
+    result = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "150"})
+    assert result.exit_code == 0, result.output
+    assert "<bool>" not in result.output
+    usage = next(line for line in result.output.splitlines() if "Usage:" in line)
+    assert "{" not in usage and "}" not in usage
+    expected = {"wrap": "AGENT MANIFEST", "compare": "AGENT MANIFEST", "validate": "BUNDLE", "evaluate": "BUNDLE", "init": "AGENT",
+                "explain": "BUNDLE [OBS]", "inspect": "AGENT"}
+    if command:
+        assert usage.split()[-len(expected[command[0]].split()):] == expected[command[0]].split(), usage
+    flags = [line for line in result.output.splitlines() if "--help" in line or "--trust-checkpoint" in line or "--force" in line]
+    assert flags and all("<" not in line for line in flags), flags

@@ -9,7 +9,7 @@ from pathlib import Path
 import yaml
 from conftest import ROOT
 
-from pwconvert.wrap import wrap
+from pwconvert.pipeline.wrap import wrap
 
 DQN = ROOT / "examples" / "lunarlander_dqn"
 

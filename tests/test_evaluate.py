@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from conftest import EXAMPLE_AGENT
 from typer.testing import CliRunner
 
-from conftest import EXAMPLE_AGENT
-from pwconvert.cli import app
+from pwconvert.cli.app import app
+from pwconvert.pipeline.validate import validate_bundle
 from pwconvert.schema_validation import schema_errors
-from pwconvert.validate import validate_bundle
 
 runner = CliRunner()
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 
 from conftest import LUNARLANDER
-from pwconvert.validate import validate_bundle
+
+from pwconvert.pipeline.validate import validate_bundle
 
 
 def test_lunarlander_sb3_example(lunarlander_wrap) -> None:
@@ -27,13 +28,16 @@ def test_cartpole_example_meets_the_paper(example_wrap) -> None:
     evaluation = example_wrap.evaluation
     assert evaluation["pwnet"]["mean"] >= 0.97 * evaluation["black_box"]["mean"]
     assert example_wrap.fidelity["test"] >= 0.985
-    assert example_wrap.export.tolerance_used < 1.0
+    export = example_wrap.export  # wrap raises if the graph is beyond tolerance; this checks what the check covered
+    assert export.states >= 1000 and set(export.max_abs_diff) == {"similarities", "action_values"}
+    assert max(export.max_abs_diff.values()) < 1e-4  # a fixed bound, not the tolerance that widens near prototypes
 
 
 def test_pendulum_continuous_example(tmp_path) -> None:
     """SAC with tanh squashing and unscaling: the wrapper learns the action before unscaling, in [-1, 1]."""
     from conftest import ROOT
-    from pwconvert.wrap import wrap
+
+    from pwconvert.pipeline.wrap import wrap
 
     folder = ROOT / "examples" / "pendulum"
     result = wrap(folder / "agent.zip", folder / "manifest.yaml", tmp_path)

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import EXAMPLE_AGENT, LUNARLANDER
 from PIL import Image
 from typer.testing import CliRunner
 
-from conftest import EXAMPLE_AGENT, LUNARLANDER
-from pwconvert.cli import app
+from pwconvert.cli.app import app
 from pwconvert.manifest import EnvSpec
-from pwconvert.rollout import run_episodes
+from pwconvert.pipeline.collect import run_episodes
 from pwconvert.runtime import Bundle
 
 runner = CliRunner()
@@ -107,16 +107,22 @@ def test_unfamiliar_states_are_flagged_in_the_runtime(example_wrap) -> None:
 
 
 def test_the_unfamiliar_rate_rises_out_of_distribution(lunarlander_wrap) -> None:
-    """In distribution at most the 5% target; with wind and turbulence (env kwargs) at least 3 times higher."""
+    """In distribution at most the 5% target; with wind and turbulence (env kwargs) at least twice the target and 3
+    times the calm rate; states no landing ever shows (rising at 9 units/s) nearly all flagged. A detector that never
+    flags fails the lower bounds, one that always flags the upper."""
     bundle = Bundle.load(lunarlander_wrap.bundle)
     target = bundle.meta["familiarity"]["target_rate"]
     calm = run_episodes(EnvSpec("LunarLander-v3"), lambda obs: (bundle.act(obs), {}), seed=7000, episodes=20)
     windy = run_episodes(EnvSpec("LunarLander-v3", {"enable_wind": True, "wind_power": 15.0, "turbulence_power": 1.5}),
                          lambda obs: (bundle.act(obs), {}), seed=8000, episodes=20)
     calm_rate, windy_rate = float(bundle.unfamiliar(calm.obs).mean()), float(bundle.unfamiliar(windy.obs).mean())
-    assert calm_rate <= target
-    assert windy_rate >= 3 * calm_rate
-    assert lunarlander_wrap.evaluation["unfamiliar_rate"] <= target
+    assert 0 < calm_rate <= target  # calibrated at a quantile of held-out states: some are flagged, not more than the target
+    assert windy_rate >= max(2 * target, 3 * calm_rate), (calm_rate, windy_rate)
+    rising = np.array(calm.obs, np.float32)
+    assert np.abs(rising[:, 3]).max() < 1.0  # vertical velocity in the data: well below 1
+    rising[:, 3] = 9.0  # inside the observation space (|v| <= 10), far outside anything a landing shows
+    assert float(bundle.unfamiliar(rising).mean()) >= 0.9
+    assert 0 < lunarlander_wrap.evaluation["unfamiliar_rate"] <= target
 
 
 @pytest.mark.parametrize("example", ["cartpole", "lunarlander"])
@@ -127,7 +133,7 @@ def test_init_writes_a_manifest_that_wraps_unchanged(example: str, tmp_path: Pat
     assert made.exit_code == 0, made.output
     text = manifest.read_text()
     assert "class_mean" in text and ("push left" in text if example == "cartpole" else "fire main engine" in text)
-    from pwconvert.wrap import wrap
+    from pwconvert.pipeline.wrap import wrap
 
     result = wrap(agent, manifest, tmp_path / "out")
     evaluation = result.evaluation

@@ -9,13 +9,14 @@ import pytest
 import torch
 from onnx import helper, numpy_helper
 
-from pwconvert.actions import ActionMap
 from pwconvert.agents import load_black_box
 from pwconvert.errors import ExportError
-from pwconvert.export import LatentProbe, check_export, export_policy
 from pwconvert.manifest import AgentSpec
-from pwconvert.model import APPROXIMATION_SLACK, ExportedPolicy, PWNet
-from pwconvert.runtime import OUTPUTS, make_session
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.export import LatentProbe, check_export, export_policy, torch_outputs
+from pwconvert.pipeline.model import APPROXIMATION_SLACK, ExportedPolicy, PWNet
+from pwconvert.runtime import OUTPUTS
+from pwconvert.runtime.sessions import make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 OBS4 = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf, np.float32))
@@ -41,8 +42,9 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
     policy = _policy(black_box, space, activations)
     model = export_policy(black_box, policy, {"action_names": ["a", "b"]})
     check = check_export(LatentProbe(model), black_box, policy, STATES)
-    assert check.states == 200 and check.action_mismatches == 0
-    assert max(check.max_abs_diff.values()) < 1e-4 and check.tolerance_used < 1.0
+    # check_export raises beyond its tolerance; what it reports must also show that it compared every output
+    assert check.states == 200 and set(check.max_abs_diff) == {"similarities", "action_values", *(["action"] if kind == "box" else [])}
+    assert max(check.max_abs_diff.values()) < 1e-4  # a fixed bound, independent of the tolerance's widening near prototypes
 
     path = tmp_path / "model.onnx"
     onnx.save_model(model, str(path), save_as_external_data=False)
@@ -52,9 +54,18 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
 
     session = make_session(path)
     assert [i.name for i in session.get_inputs()] == ["obs"] and [o.name for o in session.get_outputs()] == list(OUTPUTS)
+    expected = torch_outputs(policy, black_box.latents(STATES))  # torch on the black box's own latents, not the graph's
     for batch in (1, 33):
         action, values, sims = session.run(None, {"obs": STATES[:batch]})
         assert values.shape == (batch, 2) and sims.shape == (batch, 3)
+        np.testing.assert_allclose(sims, expected["similarities"][:batch], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(values, expected["action_values"][:batch], rtol=1e-4, atol=1e-4)
+        if kind == "discrete":
+            clear = np.abs(np.diff(expected["action_values"][:batch], axis=1))[:, 0] > 1e-3  # not a near tie
+            assert clear.sum() >= 0.9 * batch
+            np.testing.assert_array_equal(action[clear], expected["action"][:batch][clear])
+        else:
+            np.testing.assert_allclose(action, expected["action"][:batch], rtol=1e-4, atol=1e-4)
         assert action.shape == ((batch,) if kind == "discrete" else (batch, 2))
         assert action.dtype == (np.int64 if kind == "discrete" else np.float32)
     # the latent prototypes are constants of the graph: no input but obs

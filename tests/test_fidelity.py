@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pwconvert.fidelity import near_tie_agreement, on_policy
+from pwconvert.pipeline.fidelity import near_tie_agreement, on_policy
 from pwconvert.spaces import ActionSpace
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -18,25 +18,81 @@ import tally
 from conftest import EXAMPLE_AGENT, quick_manifest
 from typer.testing import CliRunner
 
-from pwconvert.cli import app
+from pwconvert.cli.app import app
+from pwconvert.pipeline.collect import STORE_PREFIX
+from pwconvert.pipeline.validate import validate_bundle
 from pwconvert.runtime import Bundle
-from pwconvert.validate import validate_bundle
 
 runner = CliRunner()
-KILL_AFTER = (0.3, 1.0, 1.8, 2.6, 3.4, 4.2, 5.0, 6.0)
-"""Seconds after the start at which a wrap is interrupted: imports, collection, training, export, writing."""
+SCHEDULE = (("start", 0.3), ("start", 1.0), ("rollout", 0.0), ("rollout", 0.4), ("rollout", 1.0), ("rollout", 1.8),
+            ("rollout", 2.8), ("rollout", 4.0))
+"""When each wrap is interrupted: seconds after its start (imports, command line), or after its first rollout
+began (the split probe on random states, then collection; then training, DAgger, export, writing). Anchored to
+the rollouts, the interrupts land mid-wrap however slow or busy the machine is."""
+MIN_MID_WRAP = 4
+"""Interrupts of SCHEDULE that must land mid-wrap: after the first rollout began, before the bundle was written."""
+CHILD = """
+import importlib.abc, importlib.machinery, os, sys
+
+class _Hook(importlib.abc.MetaPathFinder):
+    # Applied when pwconvert.pipeline.collect loads (inside the console script, so interrupt handling is in place as
+    # for users): observations go to a temporary store on disk, as pixel observations do, and each rollout
+    # (run_episodes) touches a marker file first, so that the test can tell where an interrupt landed.
+    def find_spec(self, name, path, target=None):
+        if name != 'pwconvert.pipeline.collect':
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        run = spec.loader.exec_module
+        def exec_module(module):
+            run(module)
+            module.ON_DISK_ELEMENTS = 1
+            rollout = module.run_episodes
+            def marked(*args, **kwargs):
+                open(os.environ['PWCONVERT_TEST_ROLLOUT'], 'w').close()
+                return rollout(*args, **kwargs)
+            module.run_episodes = marked
+        spec.loader.exec_module = exec_module
+        return spec
+
+sys.meta_path.insert(0, _Hook())
+from pwconvert.cli.console import entry
+sys.argv[0] = 'pwconvert'
+entry()
+"""
+"""The console script's code (pwconvert.cli.console.entry) with the hook above."""
 
 
-def _start(manifest: Path, out: Path, *extra: str) -> subprocess.Popen:
-    code = "import sys; from pwconvert.console import entry; sys.argv[0] = 'pwconvert'; entry()"  # what the console script runs
-    return subprocess.Popen([sys.executable, "-c", code, "wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+class Wraps:
+    """`pwconvert wrap` subprocesses with their own temporary directory (TMPDIR), so that nothing another pwconvert
+    on this machine leaves in the shared one is mistaken for theirs, and a marker file for the first rollout."""
 
+    def __init__(self, root: Path) -> None:
+        self.tmp = root / "tmp"
+        self.tmp.mkdir()
+        self.marker = root / "rollout"
 
-def _leftovers(out: Path) -> list[str]:
-    staging = [p.name for p in out.glob(".*")] if out.exists() else []
-    stores = [p.name for p in Path(tempfile.gettempdir()).glob("pwconvert-obs-*")]
-    return staging + stores
+    def start(self, manifest: Path, out: Path, *extra: str) -> subprocess.Popen:
+        self.marker.unlink(missing_ok=True)
+        env = {**os.environ, "TMPDIR": str(self.tmp), "PWCONVERT_TEST_ROLLOUT": str(self.marker)}
+        return subprocess.Popen([sys.executable, "-c", CHILD, "wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress", *extra],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+    def interrupt(self, process: subprocess.Popen, sig: signal.Signals, anchor: str, delay: float) -> tuple[str, bool]:
+        """Send `sig` `delay` s after the anchor; (output, whether a rollout had begun when it was sent)."""
+        if anchor == "rollout":
+            deadline = time.monotonic() + 120
+            while not self.marker.exists() and process.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.005)
+        time.sleep(delay)
+        began = self.marker.exists()
+        process.send_signal(sig)
+        output, _ = process.communicate(timeout=120)
+        return output, began
+
+    def leftovers(self, out: Path) -> list[str]:
+        """Staging directories beside the bundle and observation stores in this test's own temporary directory."""
+        staging = [p.name for p in out.glob(".*")] if out.exists() else []
+        return staging + [p.name for p in self.tmp.glob(f"{STORE_PREFIX}*")]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
@@ -44,11 +100,11 @@ def test_an_interrupted_wrap_never_leaves_a_partial_bundle(sig: signal.Signals, 
     manifest = quick_manifest(tmp_path / "m.yaml")
     out = tmp_path / "out"
     bundle = out / "cartpole.pwnet"
-    for delay in KILL_AFTER:
-        process = _start(manifest, out)
-        time.sleep(delay)
-        process.send_signal(sig)
-        output, _ = process.communicate(timeout=120)
+    wraps = Wraps(tmp_path)
+    mid_wrap, stores_left = 0, 0
+    for anchor, delay in SCHEDULE:
+        process = wraps.start(manifest, out)
+        output, began = wraps.interrupt(process, sig, anchor, delay)
         finished = process.returncode == 0
         # killed after the bundle was swapped into place (while printing, exiting): complete, not partial
         written = bundle.exists() and validate_bundle(bundle).passed
@@ -57,18 +113,30 @@ def test_an_interrupted_wrap_never_leaves_a_partial_bundle(sig: signal.Signals, 
         traceback = "Traceback" in output
         if partial or traceback:
             tally.failed("interruptions")
-        assert not partial, f"partial bundle after {sig.name} at {delay} s"
+        assert not partial, f"partial bundle after {sig.name} at {anchor} + {delay} s"
         assert not traceback, output
-        if sig == signal.SIGINT and not (finished or written):  # click answers an interrupt while it parses the command line itself
-            assert (process.returncode == 130 and "nothing was written" in output) or (process.returncode == 1 and "Aborted" in output), output
+        if not (finished or written):
+            mid_wrap += began
+            if sig == signal.SIGINT:  # click answers an interrupt while it parses the command line itself
+                assert (process.returncode == 130 and "nothing was written" in output) or (process.returncode == 1 and "Aborted" in output), output
+            else:
+                assert process.returncode == -signal.SIGKILL
+        left = wraps.leftovers(out)
+        if sig == signal.SIGINT:
+            assert left == [], (anchor, delay, left)  # an interrupted wrap cleans up after itself
+        else:
+            stores_left += any(name.startswith(f"{STORE_PREFIX}{process.pid}.") for name in left)
         if written:  # the wrap beat the signal: a complete bundle; start clean again
-            import shutil
-
             shutil.rmtree(bundle)
-    rerun = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress"])
-    assert rerun.exit_code == 0, rerun.output
+    tally.tried("interruptions mid-wrap", mid_wrap)
+    assert mid_wrap >= MIN_MID_WRAP, f"only {mid_wrap} of {len(SCHEDULE)} interrupts landed between the first rollout and the bundle"
+    if sig == signal.SIGKILL:
+        assert stores_left >= 1  # SIGKILL skips all cleanup: there was something for the next wraps to clean
+    rerun = wraps.start(manifest, out)
+    output, _ = rerun.communicate(timeout=300)
+    assert rerun.returncode == 0, output
     assert validate_bundle(bundle).passed
-    assert not [name for name in _leftovers(out) if str(os.getpid()) not in name], _leftovers(out)  # killed wraps' leftovers were cleaned
+    assert wraps.leftovers(out) == []  # killed wraps' leftovers were cleaned, and the rerun left none of its own
 
 
 def test_an_existing_bundle_is_replaced_only_with_force_and_survives_interruption(tmp_path: Path) -> None:
@@ -80,17 +148,19 @@ def test_an_existing_bundle_is_replaced_only_with_force_and_survives_interruptio
     before = (bundle / "bundle.json").read_text()
     again = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress"])
     assert again.exit_code == 2 and "already exists" in again.output and "--force" in again.output
-    for sig, delay in ((signal.SIGKILL, 2.5), (signal.SIGINT, 3.5), (signal.SIGKILL, 4.5)):
-        process = _start(manifest, out, "--force", "--seed", "7")
-        time.sleep(delay)
-        process.send_signal(sig)
-        process.communicate(timeout=120)
+    wraps = Wraps(tmp_path)
+    mid_wrap = 0
+    for sig, delay in ((signal.SIGKILL, 0.5), (signal.SIGINT, 1.5), (signal.SIGKILL, 3.0)):
+        process = wraps.start(manifest, out, "--force", "--seed", "7")
+        _, began = wraps.interrupt(process, sig, "rollout", delay)
         tally.tried("interruptions" if process.returncode != 0 else "interruptions that came after the bundle was written")
         if process.returncode != 0 and (bundle / "bundle.json").read_text() != before:
             tally.failed("interruptions")
         if process.returncode == 0:
             before = (bundle / "bundle.json").read_text()
+        mid_wrap += began and process.returncode != 0
         assert (bundle / "bundle.json").read_text() == before and validate_bundle(bundle).passed
+    assert mid_wrap >= 2, f"only {mid_wrap} of 3 interrupts landed while the replacement was being made"
     forced = runner.invoke(app, ["wrap", str(EXAMPLE_AGENT), str(manifest), "-o", str(out), "--no-progress", "--force", "--seed", "3"])
     assert forced.exit_code == 0, forced.output
     assert json.loads((bundle / "bundle.json").read_text())["data"]["seed"] == 3
@@ -141,7 +211,7 @@ def test_an_interrupt_a_finalizer_swallowed_is_raised_again() -> None:
     """Python prints and drops an exception raised in a finalizer; the console script raises the interrupt again."""
     code = (
         "import signal, sys, time\n"
-        "from pwconvert import console\n"
+        "from pwconvert.cli import console\n"
         "signal.signal(signal.SIGALRM, console._interrupt); sys.unraisablehook = console._unraisable\n"
         "class Finalized:\n"
         "    def __del__(self): raise KeyboardInterrupt\n"

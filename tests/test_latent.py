@@ -15,11 +15,11 @@ from conftest import write_manifest
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box, load_or_suggest
-from pwconvert.cli import app
-from pwconvert.envs import make_env, spaces_of
+from pwconvert.cli.app import app
 from pwconvert.errors import AgentError, NoLinearHead
 from pwconvert.manifest import AgentSpec, EnvSpec
-from pwconvert.rollout import random_policy, run_episodes
+from pwconvert.pipeline.collect import random_policy, run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
 from pwconvert.runtime import Bundle
 
 runner = CliRunner()

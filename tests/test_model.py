@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from pwconvert.actions import ActionMap
-from pwconvert.model import ExportedPolicy, PWNet, needed_action_steps
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.model import ExportedPolicy, PWNet, needed_action_steps
 from pwconvert.spaces import ActionSpace
 
 
@@ -94,7 +94,7 @@ def test_discrete_action_is_argmax_plus_start() -> None:
 @pytest.mark.parametrize("limit", [10_000, 0])
 def test_export_layout_computes_the_same_function(limit: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """Both layouts of ExportedPolicy (block-diagonal and batched second layers) equal PWNet's computation."""
-    import pwconvert.model as model_module
+    import pwconvert.pipeline.model as model_module
 
     monkeypatch.setattr(model_module, "BLOCK_DIAGONAL_LIMIT", limit)
     net = _net(p=5, latent=8, size=6, activations=("tanh", "sigmoid"))

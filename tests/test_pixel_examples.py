@@ -15,14 +15,14 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import yaml
+from conftest import ROOT
 from PIL import Image
 
-from conftest import ROOT
-from pwconvert.envs import make_env
 from pwconvert.manifest import EnvSpec
+from pwconvert.pipeline.envs import make_env
+from pwconvert.pipeline.validate import validate_bundle
+from pwconvert.pipeline.wrap import wrap
 from pwconvert.runtime import Bundle
-from pwconvert.validate import validate_bundle
-from pwconvert.wrap import wrap
 
 EXAMPLES = ROOT / "examples"
 
@@ -50,7 +50,21 @@ def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape
     assert env.action_space.contains(action[0] if meta["action_space"]["type"] == "discrete" else action[0].astype(np.float32))
     assert similarities.shape == (1, len(meta["prototypes"]))
     bundle = Bundle.load(result.bundle)
-    assert bundle.act(obs) is not None
+    discrete = meta["action_space"]["type"] == "discrete"
+    frames = [obs]
+    for _ in range(7):  # a few raw frames of a running episode, driven by the bundle
+        frame, *_ = env.step(bundle.act(frames[-1]))
+        frames.append(frame)
+    batch = np.stack(frames)
+    reference = session.run(["action"], {"obs": batch})[0]  # plain onnxruntime on the same raw frames
+    single = bundle.act(obs)
+    if discrete:
+        assert isinstance(single, int) and single == int(reference[0])
+        np.testing.assert_array_equal(bundle.act(batch), reference)
+    else:
+        np.testing.assert_allclose(single, reference[0], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(bundle.act(batch), reference, rtol=0, atol=1e-5)
+    assert bundle.act(batch).shape == reference.shape == (len(frames), *(() if discrete else (env.action_space.shape[0],)))
     with pytest.raises(ValueError, match="uint8 frames exactly as the environment gives them"):
         bundle.act(obs.astype(np.float32) / 255.0)  # frames scaled by the app: refused, not silently misread
     for prototype in meta["prototypes"]:

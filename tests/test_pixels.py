@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import pytest
+from conftest import quick_manifest
+from sb3_zoo import WRAPPERS
 from typer.testing import CliRunner
 
-from conftest import quick_manifest
-from pwconvert.cli import app
-from pwconvert.envs import make_env, spaces_of
+from pwconvert.cli.app import app
 from pwconvert.manifest import EnvSpec
-from pwconvert.rollout import ON_DISK_ELEMENTS, Rows, random_policy, run_episodes
-from sb3_zoo import WRAPPERS
+from pwconvert.pipeline.collect import ON_DISK_ELEMENTS, Rows, random_policy, run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
 
 runner = CliRunner()
 STACKED = EnvSpec("PWConvertDots-v0", wrappers=WRAPPERS["ppo-stacked"])
@@ -66,6 +66,15 @@ def test_a_pixel_bundle_takes_uint8_frames_and_records_its_wrappers(sb3_zoo, tmp
     from PIL import Image
 
     assert Image.open(prototype).width >= 144  # the rendered scene (4x upscaled) beside the agent's own view
+    # `explain` on a raw frame as the environment gives it (uint8), and a clear refusal of a scaled float frame
+    frame, picture = tmp_path / "frame.npy", tmp_path / "why.png"
+    np.save(frame, obs)
+    explained = runner.invoke(app, ["explain", str(bundle), str(frame), "-o", str(picture)])
+    assert explained.exit_code == 0, explained.output
+    assert Image.open(picture).width > 0 and f"action: move {int(action[0])}" in explained.output
+    np.save(frame, obs.astype(np.float32) / 255)
+    refused = runner.invoke(app, ["explain", str(bundle), str(frame), "-o", str(tmp_path / "no.png")])
+    assert refused.exit_code == 2 and "uint8 frames" in refused.output and not (tmp_path / "no.png").exists()
 
 
 @pytest.mark.parametrize("name", ["ppo-cnn", "sac-cnn"])

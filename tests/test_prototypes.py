@@ -10,15 +10,10 @@ from conftest import EXAMPLE_MANIFEST
 from PIL import Image
 
 from pwconvert.errors import ManifestError
+from pwconvert.explain.views import observation_view, prototype_image, state_chart
 from pwconvert.manifest import load_manifest
-from pwconvert.prototypes import (
-    check_manifest,
-    observation_view,
-    prototype_image,
-    select_prototypes,
-    state_chart,
-)
-from pwconvert.rollout import Trajectories
+from pwconvert.pipeline.collect import Trajectories
+from pwconvert.pipeline.select import check_manifest, select_prototypes
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 OBS = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf, np.float32))
@@ -119,7 +114,7 @@ def test_class_mean_for_an_action_never_taken(tmp_path: Path) -> None:
     data = _data()
     data.actions[:] = 0
     m = _manifest(tmp_path, [[{"select": "class_mean"}], [{"select": "class_mean"}]])
-    with pytest.raises(ManifestError, match=r"'a1'.*never did in 100 training states"):
+    with pytest.raises(ManifestError, match=r"class_mean found no state to choose: the black box never chose this action in 100 training states \('a1'\)"):
         select_prototypes(m, data, np.arange(100), DISCRETE, OBS)
 
 
@@ -163,3 +158,24 @@ def test_user_image_is_shown_above_the_state_chart(tmp_path: Path) -> None:
     proto = select_prototypes(m, _data(), np.arange(100), DISCRETE, OBS)[0]
     sheet = prototype_image(proto, m, _data(), renders=True, action_name="a0")
     assert sheet.height > 100 and np.asarray(sheet)[50, sheet.width // 2].tolist() == [255, 0, 0]
+
+
+def test_the_schema_lists_exactly_the_registered_selectors() -> None:
+    import json
+
+    from pwconvert.pipeline.selectors import SELECTORS
+
+    schema = json.loads((Path(__file__).parent.parent / "schemas" / "manifest.schema.json").read_text())
+    (select,) = [option for option in schema["$defs"]["state"]["oneOf"] if "select" in option["properties"]]
+    assert sorted(select["properties"]["select"]["enum"]) == sorted(SELECTORS)
+
+
+@pytest.mark.parametrize(
+    ("shape", "frames", "height", "width"),
+    [((84, 84), 1, 84, 84), ((96, 96, 3), 1, 96, 96), ((3, 64, 64), 1, 64, 64), ((4, 84, 84), 4, 84, 84), ((4, 210, 160, 3), 4, 210, 160), ((4, 3, 64, 48), 4, 64, 48)],
+)
+def test_image_observations_are_shown_frame_by_frame(shape: tuple[int, ...], frames: int, height: int, width: int) -> None:
+    """A frame stack (colour ones included, as FrameStackObservation gives them) is its frames side by side."""
+    view = observation_view(np.random.default_rng(0).random(shape), "state")
+    scale = view.height // height
+    assert view.height == scale * height and view.width == scale * (frames * width + 4 * (frames - 1))

@@ -3,10 +3,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pwconvert.envs import make_env, spaces_of
 from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
-from pwconvert.rollout import random_policy, replay_frame, run_episodes
+from pwconvert.pipeline.collect import random_policy, replay_frame, run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
 
 CARTPOLE = EnvSpec("CartPole-v1")
 

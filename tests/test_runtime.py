@@ -69,7 +69,8 @@ def test_not_a_bundle(tmp_path: Path) -> None:
 def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wrap, bundle_copy: Path) -> None:
     import json
 
-    from pwconvert.runtime import choose_threads
+    from pwconvert.pipeline.package import refresh
+    from pwconvert.runtime.sessions import choose_threads
 
     recorded = json.loads((example_wrap.bundle / "bundle.json").read_text())
     runtime, measured = recorded["runtime"], recorded["run"]["batch_1_latency_us"]
@@ -77,7 +78,7 @@ def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wr
     assert runtime["execution_mode"] == "sequential"
     meta = json.loads((bundle_copy / "bundle.json").read_text())
     meta["runtime"]["intra_op_num_threads"] = 2
-    (bundle_copy / "bundle.json").write_text(json.dumps(meta))
+    refresh(bundle_copy, meta)  # re-hashed, as `evaluate` does: a plain edit would be refused
     assert Bundle.load(bundle_copy).session.get_session_options().intra_op_num_threads == 2
     assert Bundle.load(bundle_copy, threads=1).session.get_session_options().intra_op_num_threads == 1
 
@@ -87,6 +88,6 @@ def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wr
     [(12.0, 30.0, 1), (12.0, 8.0, 1), (40.0, 20.0, 1), (150.0, 100.0, 0), (150.0, 145.0, 1), (250.0, 150.0, 0)],
 )
 def test_the_pool_is_chosen_only_for_slow_graphs_it_clearly_speeds_up(one: float, pool: float, chosen: int) -> None:
-    from pwconvert.runtime import choose_threads
+    from pwconvert.runtime.sessions import choose_threads
 
     assert choose_threads({1: one, 0: pool}) == chosen

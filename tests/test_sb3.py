@@ -15,11 +15,12 @@ from sb3_zoo import SPECS, WRAPPERS, evil_pickle, rewrite_zip
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box
-from pwconvert.cli import app
-from pwconvert.envs import make_env, spaces_of
+from pwconvert.cli.app import app
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec, EnvSpec
-from pwconvert.rollout import random_policy, run_episodes
+from pwconvert.pipeline.collect import random_policy, run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
+from pwconvert.pipeline.validate import BUNDLE_CHECKS
 
 runner = CliRunner()
 NAMES = sorted(SPECS)
@@ -100,7 +101,9 @@ def test_wrap_then_validate(name: str, sb3_zoo, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     bundle = tmp_path / "out" / f"{zoo.path.stem}.pwnet"
     check = runner.invoke(app, ["validate", str(bundle), "--agent", str(zoo.path), "--episodes", "2"])
-    assert "FAIL  agent-source" not in check.output and "PASS  test-vectors" in check.output
+    verdicts = {line.split()[1]: line.split()[0] for line in check.output.splitlines() if line.startswith(("PASS ", "FAIL "))}
+    assert set(verdicts) == {name for name, _ in BUNDLE_CHECKS} | {"agent-source", "agent-fidelity"}, check.output
+    assert check.exit_code == 0 and set(verdicts.values()) == {"PASS"}, check.output
     meta = json.loads((bundle / "bundle.json").read_text())
     assert meta["source_agent"]["format"] == "sb3" and meta["source_agent"]["head"] == HEADS[name]
     if SPECS[name][2] in ("Pendulum-v1",) and SPECS[name][0] in ("SAC", "TD3"):

@@ -13,11 +13,11 @@ from sb3_zoo import evil_pickle, rewrite_zip
 from typer.testing import CliRunner
 
 from pwconvert.agents import load_black_box
-from pwconvert.cli import app
-from pwconvert.envs import make_env, spaces_of
+from pwconvert.cli.app import app
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec, EnvSpec
-from pwconvert.rollout import random_policy, run_episodes
+from pwconvert.pipeline.collect import random_policy, run_episodes
+from pwconvert.pipeline.envs import make_env, spaces_of
 
 pytest.importorskip("sb3_contrib")
 runner = CliRunner()

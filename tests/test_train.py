@@ -3,10 +3,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pwconvert.actions import ActionMap
 from pwconvert.manifest import TrainingConfig
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.train import split_rows, train_pwnet
 from pwconvert.spaces import ActionSpace
-from pwconvert.train import split_rows, train_pwnet
 
 DISCRETE = ActionSpace("discrete", 3)
 BOX = ActionSpace("box", 1, low=np.array([-1.0], np.float32), high=np.array([1.0], np.float32))

@@ -11,9 +11,9 @@ from conftest import EXAMPLE_AGENT
 from onnx import numpy_helper
 from typer.testing import CliRunner
 
-from pwconvert.bundle import file_hashes, integrity, meta_text
-from pwconvert.cli import app
-from pwconvert.validate import validate_bundle
+from pwconvert.cli.app import app
+from pwconvert.pipeline.validate import validate_bundle
+from pwconvert.runtime.integrity import file_hashes, integrity, meta_text
 
 runner = CliRunner()
 
@@ -118,7 +118,15 @@ def test_agent_check_passes_for_the_source_agent(example_wrap) -> None:
     report = validate_bundle(example_wrap.bundle, agent=EXAMPLE_AGENT, episodes=3)
     assert report.passed, report.text()
     fidelity = next(c for c in report.checks if c.name == "agent-fidelity")
-    assert "fresh states" in fidelity.measured and fidelity.tolerance.startswith(">=")
+    assert "fresh states" in fidelity.measured and "the recorded on-policy accuracy" in fidelity.tolerance
+
+
+@pytest.mark.parametrize(("rate", "n", "passes"), [(0.96, 50, True), (0.90, 50, False), (0.97, 4000, False), (0.985, 4000, True)])
+def test_the_fresh_accuracy_bound_allows_sampling_noise_and_nothing_more(rate: float, n: int, passes: bool) -> None:
+    """Against a recorded accuracy of 1.0 (allowed: 0.98): two misses in 50 states are noise, 3% of 4000 are not."""
+    from pwconvert.pipeline.validate import ACCURACY_DROP, CONFIDENCE_Z, wilson_upper
+
+    assert (wilson_upper(rate, n, CONFIDENCE_Z) >= 1.0 - ACCURACY_DROP) == passes
 
 
 def test_agent_check_fails_for_another_agent(example_wrap, tmp_path: Path) -> None:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import zipfile
+import json
+import re
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from pwconvert.agents.blackbox import BlackBox, check_observation, check_spaces
+from pwconvert.agents.formats import BY_NAME, FORMATS, LoadRequest, Probe
 from pwconvert.agents.onnx_graph import LinearLayer
 from pwconvert.errors import AgentError, NoLinearHead
 from pwconvert.manifest import AgentSpec
@@ -14,8 +17,7 @@ from pwconvert.spaces import ObservationSpace
 
 __all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box", "load_or_suggest"]
 
-SUPPORTED = ("torchscript", "torch", "sb3", "onnx")
-_PICKLE_PROTOCOL_MARK = b"\x80"
+SUPPORTED = tuple(f.name for f in FORMATS)
 _EXPECTED = (
     "Expected a TorchScript module (torch.jit.save), a torch.save'd module or state dict, a stable-baselines3 "
     "zip (model.save) or an ONNX model."
@@ -23,39 +25,69 @@ _EXPECTED = (
 
 
 def detect_format(path: Path) -> str:
-    """The checkpoint format, from the file's content (not its extension)."""
+    """The checkpoint format, from the file's content (not its extension).
+
+    A pwconvert bundle (its directory, or its model.onnx) and a pwconvert manifest are refused with what to pass
+    instead: they are the natural mistakes when AGENT is typed after a `wrap`.
+    """
     path = Path(path)
+    if path.is_dir():
+        if (path / _BUNDLE_JSON).is_file():
+            raise AgentError(f"{path}: this is a pwconvert bundle (a NAME.pwnet directory), not an agent. {_pass_the_source(path)}")
+        raise AgentError(f"{path}: a directory, not an agent checkpoint file. {_EXPECTED}")
     if not path.is_file():
         raise AgentError(f"{path}: agent checkpoint not found. {_EXPECTED}")
-    if zipfile.is_zipfile(path):
-        try:
-            with zipfile.ZipFile(path) as archive:
-                names = archive.namelist()
-        except zipfile.BadZipFile as exc:
-            raise AgentError(f"{path}: a damaged zip archive ({exc}). Re-save the checkpoint.") from None
-        if "policy.pth" in names and "data" in names:
-            return "sb3"
-        if any("/code/" in n for n in names) and any(n.endswith("constants.pkl") for n in names):
-            return "torchscript"
-        if any(n.endswith("data.pkl") for n in names):
-            return "torch"
-        raise AgentError(f"{path}: a zip archive, but not one pwconvert knows (found {', '.join(names[:4])}, ...). {_EXPECTED}")
-    head = path.read_bytes()[:64]
-    if head.startswith(_PICKLE_PROTOCOL_MARK):
-        return "torch"  # torch.save in the legacy (non-zip) format
-    if _looks_like_onnx(path):
-        return "onnx"
-    shown = head[:8].hex(" ") if head else "nothing (the file is empty)"
+    probe = Probe.of(path)
+    found = next((f.name for f in FORMATS if f.recognise(probe)), None)
+    if found == "onnx" and _is_bundle_graph(probe.onnx):
+        bundle = path.parent if (path.parent / _BUNDLE_JSON).is_file() else None
+        where = f" (of the bundle {bundle})" if bundle is not None else ""
+        raise AgentError(f"{path}: this is a pwconvert bundle's model.onnx{where}, not an agent. {_pass_the_source(bundle)}")
+    if found is not None:
+        return found
+    if probe.zip_names is not None:
+        raise AgentError(f"{path}: a zip archive, but not one pwconvert knows (found {', '.join(probe.zip_names[:4])}, ...). {_EXPECTED}")
+    if looks_like_manifest(path):
+        raise AgentError(f"{path}: this is a pwconvert manifest (YAML), not an agent checkpoint. Pass the agent checkpoint (wrap and compare take AGENT first, then MANIFEST).")
+    shown = probe.head[:8].hex(" ") if probe.head else "nothing (the file is empty)"
     raise AgentError(f"{path}: not a checkpoint pwconvert recognises (it starts with {shown}). {_EXPECTED}")
 
 
-def _looks_like_onnx(path: Path) -> bool:
-    import onnx
+_BUNDLE_JSON = "bundle.json"
+_BUNDLE_OUTPUTS = ["action", "action_values", "similarities"]
 
+
+def _is_bundle_graph(model: Any) -> bool:
+    """A graph pwconvert exported: its metadata says so, or it has a bundle's three outputs."""
+    if any(p.key == "pwconvert_bundle" for p in model.metadata_props):
+        return True
+    return [o.name for o in model.graph.output] == _BUNDLE_OUTPUTS
+
+
+def _pass_the_source(bundle: Path | None) -> str:
+    """What to pass instead of a bundle: the checkpoint it was made from, as its bundle.json records it."""
+    advice = "Pass the agent checkpoint the bundle was made from"
+    if bundle is None:
+        return f"{advice} (the source_agent field of the bundle's bundle.json records which file)."
     try:
-        return len(onnx.load(str(path), load_external_data=False).graph.node) > 0
-    except Exception:  # noqa: BLE001 - protobuf raises DecodeError and others for non-ONNX bytes
+        source = json.loads((bundle / _BUNDLE_JSON).read_text())["source_agent"]
+        return f"{advice}: {bundle / _BUNDLE_JSON} records source_agent.file '{source['file']}' ({source['format']}, sha256 {source['sha256'][:12]}...)."
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{advice} (the source_agent field of {bundle / _BUNDLE_JSON} records which file)."
+
+
+def looks_like_manifest(path: Path) -> bool:
+    """A text file with a top-level `pwconvert:` key, what every manifest starts with (or named .yaml/.yml)."""
+    path = Path(path)
+    if not path.is_file():
         return False
+    if path.suffix.lower() in (".yaml", ".yml"):
+        return True
+    head = path.read_bytes()[: 1 << 16]
+    if b"\x00" in head:
+        return False
+    text = head.decode(errors="replace")  # 64 KiB may end inside a character
+    return re.search(r"^[\"']?pwconvert[\"']?[ \t]*:", text, re.MULTILINE) is not None
 
 
 def load_black_box(
@@ -87,17 +119,7 @@ def _load(path: str | Path, spec: AgentSpec, observation: ObservationSpace | Non
         raise AgentError(f"{path}: agent.format is '{spec.format}' but the file's content is a {found} checkpoint. Set agent.format to '{found}' or 'auto'.")
     if vecnormalize is not None and found != "sb3":
         raise AgentError(f"--vecnormalize applies to stable-baselines3 zips; {path} is a {found} checkpoint. Fold the normalisation into the agent instead.")
-    if found == "sb3":
-        from pwconvert.agents.sb3 import load_sb3
-
-        return load_sb3(path, spec, observation, Path(vecnormalize) if vecnormalize is not None else None)
-    if found == "onnx":
-        from pwconvert.agents.onnx_agent import load_onnx
-
-        return load_onnx(path, spec, observation)
-    from pwconvert.agents.torch_agents import load_torch_black_box
-
-    return load_torch_black_box(path, found, spec, observation, trust)
+    return BY_NAME[found].load(LoadRequest(path, found, spec, observation, trust, Path(vecnormalize) if vecnormalize is not None else None))
 
 
 def load_or_suggest(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False) -> tuple[BlackBox, str | None]:

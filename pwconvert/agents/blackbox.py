@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from pwconvert.actions import ActionMap
 from pwconvert.agents.onnx_graph import (
     LATENT,
     LatentCandidate,
@@ -30,7 +29,8 @@ from pwconvert.agents.onnx_graph import (
     suggest_latent,
 )
 from pwconvert.errors import AgentError, EnvironmentSpecError, NoLinearHead
-from pwconvert.runtime import make_session, run_chunked
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.runtime.sessions import make_session, run_chunked
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 HEAD_OUTPUT = "pwconvert_head_output"

@@ -13,12 +13,12 @@ import onnx
 from onnx import version_converter
 
 from pwconvert.agents.blackbox import BlackBox, split_agent
+from pwconvert.agents.formats import LoadRequest
 from pwconvert.agents.onnx_graph import rename_tensor
+from pwconvert.agents.torch_onnx import IR_VERSION, OPSET
 from pwconvert.errors import AgentError
-from pwconvert.manifest import AgentSpec
-from pwconvert.runtime import make_session, sha256_file
-from pwconvert.spaces import ObservationSpace
-from pwconvert.torch_onnx import IR_VERSION, OPSET
+from pwconvert.runtime.integrity import sha256_file
+from pwconvert.runtime.sessions import make_session
 
 
 def _prepare(model: onnx.ModelProto, path: Path) -> onnx.ModelProto:
@@ -36,7 +36,7 @@ def _prepare(model: onnx.ModelProto, path: Path) -> onnx.ModelProto:
         try:
             model = version_converter.convert_version(model, OPSET)
         except Exception as exc:  # noqa: BLE001 - the converter raises several types
-            raise AgentError(f"{path}: cannot convert the graph from opset {opset} to {OPSET} ({exc}). Export it at opset {OPSET}.") from None
+            raise AgentError(f"{path}: cannot convert the graph from opset {opset} to {OPSET} ({exc}). Export it at opset {OPSET}.") from exc
     model.ir_version = max(model.ir_version, IR_VERSION)
     if inputs[0].name != "obs":
         rename_tensor(model.graph, inputs[0].name, "obs")
@@ -46,11 +46,12 @@ def _prepare(model: onnx.ModelProto, path: Path) -> onnx.ModelProto:
     return model
 
 
-def load_onnx(path: Path, spec: AgentSpec, observation: ObservationSpace | None) -> BlackBox:
+def load_onnx(request: LoadRequest) -> BlackBox:
+    path, spec, observation = request.path, request.spec, request.observation
     try:
         model = onnx.load(str(path))
     except Exception as exc:  # noqa: BLE001 - protobuf and external-data errors
-        raise AgentError(f"{path}: cannot be read as ONNX ({exc}).") from None
+        raise AgentError(f"{path}: cannot be read as ONNX ({exc}).") from exc
     model = _prepare(model, path)
     dims = [d.dim_value or None for d in model.graph.input[0].type.tensor_type.shape.dim[1:]]
     if observation is not None and tuple(dims) != observation.shape and None not in dims:
@@ -58,14 +59,14 @@ def load_onnx(path: Path, spec: AgentSpec, observation: ObservationSpace | None)
     try:
         session = make_session(model.SerializeToString())
     except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail/InvalidGraph
-        raise AgentError(f"{path}: onnxruntime cannot load the graph ({exc}).") from None
+        raise AgentError(f"{path}: onnxruntime cannot load the graph ({exc}).") from exc
     output = model.graph.output[0].name
 
     def reference(obs: np.ndarray) -> np.ndarray:
         try:
             return session.run([output], {"obs": np.ascontiguousarray(obs, dtype=np.float32)})[0]
         except Exception as exc:  # noqa: BLE001 - e.g. a batch size fixed inside the graph
-            raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from None
+            raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from exc
 
     reference(np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32))
     split = split_agent(model, spec.head, spec.latent, path)

@@ -67,7 +67,7 @@ def load_vecnormalize(path: Path, obs_shape: tuple[int, ...]) -> dict[str, Any]:
     try:
         wrapper = _fields(inert_load(Path(path)))
     except Exception as exc:  # noqa: BLE001 - any malformed pickle
-        raise AgentError(f"--vecnormalize {path}: not a readable VecNormalize file ({exc}).") from None
+        raise AgentError(f"--vecnormalize {path}: not a readable VecNormalize file ({exc}).") from exc
     stats = _fields(wrapper.get("obs_rms"))
     mean, var = stats.get("mean"), stats.get("var")
     if not isinstance(mean, np.ndarray) or not isinstance(var, np.ndarray):

@@ -33,11 +33,11 @@ import torch
 from torch import nn
 
 from pwconvert.agents.blackbox import BlackBox, check_observation
+from pwconvert.agents.formats import LoadRequest
 from pwconvert.agents.safe_pickle import load_vecnormalize
 from pwconvert.agents.torch_agents import black_box_from_module, load_weights
 from pwconvert.errors import AgentError
-from pwconvert.manifest import AgentSpec
-from pwconvert.runtime import sha256_file
+from pwconvert.runtime.integrity import sha256_file
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 FAMILIES = {
@@ -59,7 +59,7 @@ def read_zip(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
     try:
         return _read_zip(path)
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as exc:
-        raise AgentError(f"{path}: the stable-baselines3 zip is damaged ({exc}). Save the model again with model.save().") from None
+        raise AgentError(f"{path}: the stable-baselines3 zip is damaged ({exc}). Save the model again with model.save().") from exc
 
 
 def _read_zip(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
@@ -71,13 +71,13 @@ def _read_zip(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]
         try:
             data = json.loads(archive.read("data"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise AgentError(f"{path}: the zip's 'data' entry is not JSON ({exc}); the file is damaged. Save the model again.") from None
+            raise AgentError(f"{path}: the zip's 'data' entry is not JSON ({exc}); the file is damaged. Save the model again.") from exc
         policy = archive.read("policy.pth")
         version = archive.read("_stable_baselines3_version").decode(errors="replace").strip() if "_stable_baselines3_version" in names else "unknown"
     try:
         state = load_weights(policy, f"{path}:policy.pth")
-    except Exception:  # noqa: BLE001 - pickle.UnpicklingError: not a plain state dict
-        raise AgentError(f"{path}: policy.pth is not a plain state dict (it holds pickled objects), so pwconvert will not load it. Re-save the model with stable-baselines3 2.x.") from None
+    except Exception as exc:  # noqa: BLE001 - pickle.UnpicklingError: not a plain state dict
+        raise AgentError(f"{path}: policy.pth is not a plain state dict (it holds pickled objects), so pwconvert will not load it. Re-save the model with stable-baselines3 2.x.") from exc
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise AgentError(f"{path}: policy.pth does not hold a state dict of tensors.")
     return data, state, version
@@ -193,7 +193,7 @@ def _features(state: dict[str, torch.Tensor], prefix: str, path: Path) -> nn.Mod
         try:
             return NatureCNN(state, prefix)
         except (KeyError, ValueError) as exc:
-            raise AgentError(f"{path}: '{prefix}' looks like a CNN but not SB3's NatureCNN ({exc}); pwconvert rebuilds NatureCNN only.") from None
+            raise AgentError(f"{path}: '{prefix}' looks like a CNN but not SB3's NatureCNN ({exc}); pwconvert rebuilds NatureCNN only.") from exc
     if any(k.startswith(prefix + ".") for k in state):
         raise AgentError(f"{path}: '{prefix}' is a custom features extractor; pwconvert rebuilds FlattenExtractor and NatureCNN only.")
     return nn.Flatten()
@@ -352,7 +352,7 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     try:
         actor = ACTORS[family](state, pre, activation, path)
     except KeyError as exc:
-        raise AgentError(f"{path}: policy.pth lacks {exc} for a {family} policy; the zip is damaged or from an unsupported SB3 version ({version}).") from None
+        raise AgentError(f"{path}: policy.pth lacks {exc} for a {family} policy; the zip is damaged or from an unsupported SB3 version ({version}).") from exc
     used = {k: v for k, v in state.items() if k in actor.state_dict()}
     problems = actor.load_state_dict(used, strict=False)
     if problems.missing_keys:
@@ -361,8 +361,9 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn, n_quantiles)
 
 
-def load_sb3(path: Path, spec: AgentSpec, observation: ObservationSpace | None, vecnormalize: Path | None) -> BlackBox:
+def load_sb3(request: LoadRequest) -> BlackBox:
     """Rebuild the zip's actor and split it; `observation` is the environment's space (None: as declared)."""
+    path, spec, observation, vecnormalize = request.path, request.spec, request.observation, request.vecnormalize
     built = rebuild(path, observation, vecnormalize)
     squash = "tanh" if built.family in ("SAC", "TD3", "TQC") or built.squash_output else "identity"
     pre = built.preprocess

@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from pwconvert.agents.blackbox import BlackBox, split_agent
+from pwconvert.agents.formats import LoadRequest
+from pwconvert.agents.torch_onnx import export_module
 from pwconvert.errors import AgentError
 from pwconvert.manifest import AgentSpec
-from pwconvert.runtime import sha256_file
-from pwconvert.spaces import ObservationSpace
-from pwconvert.torch_onnx import export_module
+from pwconvert.runtime.integrity import sha256_file
 
 _STATE_DICT_KEYS = ("state_dict", "model_state_dict", "model", "policy")
 
@@ -39,7 +39,7 @@ def load_torchscript(path: Path) -> torch.nn.Module:
     try:
         module = torch.jit.load(str(path), map_location="cpu")
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError with varied messages
-        raise AgentError(f"{path}: looks like a TorchScript archive but torch.jit.load failed: {last_line(exc)}. Re-save it with torch.jit.save.") from None
+        raise AgentError(f"{path}: looks like a TorchScript archive but torch.jit.load failed: {last_line(exc)}. Re-save it with torch.jit.save.") from exc
     return module.eval()
 
 
@@ -52,30 +52,30 @@ def load_weights(source: Path | bytes, where: str) -> Any:
     except pickle.UnpicklingError:
         raise
     except Exception as exc:  # noqa: BLE001 - corrupt archives raise RuntimeError and others
-        raise AgentError(f"{where}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from None
+        raise AgentError(f"{where}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from exc
 
 
 def load_torch_module(path: Path, spec: AgentSpec, trust: bool) -> torch.nn.Module:
     """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`)."""
     try:
         obj = load_weights(path, str(path))
-    except pickle.UnpicklingError:
+    except pickle.UnpicklingError as exc:
         if not trust:
             raise AgentError(
                 f"{path}: this is a pickled torch module, and loading it runs arbitrary Python code from the file. "
                 "pwconvert refuses it by default. If you trust where it came from, rerun with --trust-checkpoint; "
                 "better, save the agent as TorchScript (torch.jit.script(agent).save('agent.pt')), which loads safely, "
                 "or save its state_dict and name a factory in agent.factory."
-            ) from None
+            ) from exc
         try:
             obj = torch.load(path, map_location="cpu", weights_only=False)  # trusted by the user's explicit flag
         except (ModuleNotFoundError, AttributeError) as exc:
             raise AgentError(
                 f"{path}: the pickle refers to code that cannot be imported here ({exc}). Put the module that defines "
                 "the agent's class on PYTHONPATH, or save the agent as TorchScript instead."
-            ) from None
+            ) from exc
         except Exception as exc:  # noqa: BLE001 - a damaged pickle raises UnpicklingError, EOFError, ValueError, ...
-            raise AgentError(f"{path}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from None
+            raise AgentError(f"{path}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from exc
     if isinstance(obj, torch.nn.Module):
         return obj.eval()
     state = _state_dict_of(obj)
@@ -95,7 +95,7 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool) -> torch.nn.Modu
         raise AgentError(
             f"{path}: the state dict does not fit the module that agent.factory '{spec.factory}' builds: {reasons}. "
             "Make the factory build the same architecture the weights were saved from."
-        ) from None
+        ) from exc
     return module.eval()
 
 
@@ -120,16 +120,16 @@ def build_with_factory(spec: AgentSpec) -> torch.nn.Module:
     try:
         factory: Callable[[], Any] = getattr(importlib.import_module(module_name), attribute)
     except ModuleNotFoundError as exc:
-        raise AgentError(f"{where}: module '{exc.name}' not found beside the manifest or on PYTHONPATH. Fix the name or add its folder to PYTHONPATH.") from None
-    except AttributeError:
-        raise AgentError(f"{where}: module '{module_name}' has no '{attribute}'. Name a function that returns the agent's nn.Module.") from None
+        raise AgentError(f"{where}: module '{exc.name}' not found beside the manifest or on PYTHONPATH. Fix the name or add its folder to PYTHONPATH.") from exc
+    except AttributeError as exc:
+        raise AgentError(f"{where}: module '{module_name}' has no '{attribute}'. Name a function that returns the agent's nn.Module.") from exc
     finally:
         if added:
             sys.path.remove(str(spec.base_dir))
     try:
         module = factory()
     except Exception as exc:  # noqa: BLE001 - user code
-        raise AgentError(f"{where} failed when called without arguments: {last_line(exc)}.") from None
+        raise AgentError(f"{where} failed when called without arguments: {last_line(exc)}.") from exc
     if not isinstance(module, torch.nn.Module):
         raise AgentError(f"{where} returned a {type(module).__name__}, not an nn.Module.")
     return module
@@ -163,7 +163,7 @@ def module_reference(module: torch.nn.Module, path: Path) -> Callable[[np.ndarra
                     f"{path}: the agent fails on a batch of observations of shape {tuple(obs.shape)} from the "
                     f"environment: {last_line(exc)}.{_input_hint(module)} Check that env.id is the "
                     "environment the agent was trained on."
-                ) from None
+                ) from exc
         if not isinstance(out, torch.Tensor):
             raise AgentError(
                 f"{path}: the agent returns a {type(out).__name__}; pwconvert needs forward(obs) to return one "
@@ -186,12 +186,13 @@ def black_box_from_module(
         raise AgentError(
             f"{path}: the agent could not be exported to ONNX: {last_line(exc)}. pwconvert needs a forward pass "
             "that torch.export or the TorchScript exporter can follow (no data-dependent Python control flow)."
-        ) from None
+        ) from exc
     return BlackBox(fmt, path, sha256_file(path), split_agent(model, head, latent, path), reference, **extra)
 
 
-def load_torch_black_box(path: Path, fmt: str, spec: AgentSpec, observation: ObservationSpace | None, trust: bool) -> BlackBox:
+def load_torch_black_box(request: LoadRequest) -> BlackBox:
     """TorchScript or torch.save'd agent -> BlackBox; without `observation` the input is the first layer's width."""
+    path, fmt, spec, observation, trust = request.path, request.format, request.spec, request.observation, request.trust
     module = load_torchscript(path) if fmt == "torchscript" else load_torch_module(path, spec, trust)
     if observation is None:
         first = first_linear(module)

@@ -13,7 +13,7 @@ from pwconvert.baselines.kmeans import train_kmeans
 from pwconvert.baselines.pwnet import train_pwnet_method, train_random_prototypes
 from pwconvert.baselines.pwnet_star import train_pwnet_star
 from pwconvert.baselines.viper import train_viper
-from pwconvert.rollout import Policy
+from pwconvert.pipeline.collect import Policy
 
 METHODS: dict[str, tuple[str, Callable[[Setting, int], Policy]]] = {
     "pwnet": ("PW-Net", train_pwnet_method),

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pwconvert.actions import ActionMap
 from pwconvert.agents import BlackBox
 from pwconvert.manifest import Manifest
-from pwconvert.rollout import Policy, Trajectories
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.collect import Policy, Trajectories
+from pwconvert.pipeline.train import Splits
 from pwconvert.spaces import ObservationSpace
-from pwconvert.train import Splits
 
 
 @dataclass

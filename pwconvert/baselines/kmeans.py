@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from pwconvert.baselines.common import Setting, similarity
-from pwconvert.rollout import Policy
+from pwconvert.pipeline.collect import Policy
 
 _CHUNK = 65536
 

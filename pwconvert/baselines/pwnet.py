@@ -8,9 +8,9 @@ import numpy as np
 
 from pwconvert.baselines.common import Setting, torch_values
 from pwconvert.manifest import Manifest, StateChoice
-from pwconvert.prototypes import select_prototypes
-from pwconvert.rollout import Policy
-from pwconvert.train import train_pwnet
+from pwconvert.pipeline.collect import Policy
+from pwconvert.pipeline.select import select_prototypes
+from pwconvert.pipeline.train import train_pwnet
 
 
 def _train(setting: Setting, manifest: Manifest, seed: int) -> Policy:
@@ -31,6 +31,6 @@ def train_random_prototypes(setting: Setting, seed: int) -> Policy:
     """PW-Net with every prototype drawn at random from the training data (the paper's section 5.2)."""
     manifest = setting.manifest
     randomised = tuple(
-        replace(action, prototypes=tuple(replace(p, state=StateChoice(kind="random")) for p in action.prototypes)) for action in manifest.actions
+        replace(action, prototypes=tuple(replace(p, state=StateChoice(kind="select", selector="random")) for p in action.prototypes)) for action in manifest.actions
     )
     return _train(setting, replace(manifest, actions=randomised, training=replace(manifest.training, seed=seed)), seed)

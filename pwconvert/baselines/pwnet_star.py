@@ -18,8 +18,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from pwconvert.baselines.common import Setting
-from pwconvert.model import ACTIVATIONS, NORM_EPS
-from pwconvert.rollout import Policy
+from pwconvert.pipeline.collect import Policy
+from pwconvert.pipeline.model import ACTIVATIONS, NORM_EPS
 
 LAMBDAS = {True: (0.8, 0.08), False: (0.08, 0.008)}  # discrete, continuous: (clustering, separation)
 _CHUNK = 65536

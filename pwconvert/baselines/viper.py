@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pwconvert.baselines.common import Setting
-from pwconvert.rollout import Policy, run_episodes
+from pwconvert.pipeline.collect import Policy, run_episodes
 
 ITERATIONS = 6
 EPISODES_PER_ITERATION = 10

@@ -1,0 +1,115 @@
+"""`pwconvert explain`: why a bundle acts as it does on one state, or over a whole episode, as a picture.
+
+Both read the decision off the exported graph through `pwconvert.runtime` (the same numbers an app gets).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pwconvert.errors import BundleError
+from pwconvert.explain.pictures import episode_frame, explanation_picture, max_similarity_of
+from pwconvert.explain.views import observation_view
+from pwconvert.runtime import Bundle, Explanation
+
+
+def load_observation(path: Path, bundle: Bundle) -> np.ndarray:
+    """One observation saved with numpy.save, checked against the bundle's input (shape, dtype, values) and returned
+    as the graph takes it: a pixel bundle's uint8 frame stays uint8, a feature vector becomes float32."""
+    if not path.is_file():
+        raise BundleError(f"{path}: observation file not found. Save one observation with numpy.save(path, obs).")
+    try:
+        obs = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise BundleError(f"{path}: not a .npy array ({exc}). Save the observation with numpy.save.") from exc
+    shape = bundle.observation_space.shape
+    if obs.shape == (1, *shape):
+        obs = obs[0]
+    if obs.shape != shape:
+        raise BundleError(f"{path}: has shape {obs.shape}; the bundle takes one observation of shape {shape}.")
+    try:
+        batch, _ = bundle.batch(obs)
+    except ValueError as exc:
+        raise BundleError(f"{path}: {exc}.") from exc
+    return batch[0]
+
+
+def explain_state(bundle_path: Path, obs_path: Path, out: Path) -> Explanation:
+    """Explain one saved observation and write the picture to `out` (PNG)."""
+    bundle = Bundle.load(bundle_path)
+    obs = load_observation(obs_path, bundle)
+    why = bundle.explain(obs)
+    labels = bundle.meta["env"].get("observation_labels") or None
+    view = observation_view(obs, f"the state ({obs_path.name})", labels)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    explanation_picture(why, view, max_similarity_of(bundle.meta["model"]["similarity_eps"])).save(out, format="PNG")
+    return why
+
+
+@dataclass
+class Replay:
+    path: Path
+    steps: int
+    episode_return: float
+    unfamiliar_rate: float | None
+
+
+def replay_episode(bundle_path: Path, out: Path, seed: int = 0, max_steps: int | None = None, show_progress: bool = False) -> Replay:
+    """Run the bundle for one episode in its environment and write an animated GIF, one frame per step.
+
+    With `show_progress`, a bar counts the steps (up to `max_steps` or the environment's time limit) and then the
+    frames encoded (most of the time goes to the GIF's palette quantisation). The GIF is written beside `out` and
+    renamed over it, so an interrupted replay leaves no half-written picture.
+    """
+    import os
+
+    from pwconvert.manifest import EnvSpec
+    from pwconvert.pipeline.envs import can_render, make_env
+    from pwconvert.progress import Progress
+
+    bundle = Bundle.load(bundle_path)
+    spec = EnvSpec.from_json(bundle.meta["env"])
+    env = make_env(spec, render=True)
+    if not can_render(env):
+        raise BundleError(f"{spec.id} cannot render rgb_array frames, so there is no episode to show.")
+    top = max_similarity_of(bundle.meta["model"]["similarity_eps"])
+    limits = [n for n in (max_steps, getattr(env.spec, "max_episode_steps", None)) if n is not None]
+    frames, flags, total = [], [], 0.0
+    obs, _ = env.reset(seed=seed)
+    try:
+        with Progress("episode", total=min(limits) if limits else None, enabled=show_progress) as bar:
+            while max_steps is None or len(frames) < max_steps:
+                why = bundle.explain(obs)
+                frames.append(episode_frame(env.render(), why, len(frames), top))
+                flags.append(bool(why.unfamiliar))
+                obs, reward, terminated, truncated, _ = env.step(why.action)
+                total += float(reward)
+                bar.advance(1, status=f"return {total:.2f}")
+                if terminated or truncated:
+                    break
+            bar.finish()
+    finally:
+        env.close()
+    fps = int(env.metadata.get("render_fps") or 30)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.with_name(f".{out.name}.partial")
+    try:
+        with Progress("writing GIF", total=len(frames), enabled=show_progress) as bar:
+
+            def counted(rest: list) -> Iterator:  # PIL encodes each frame as it takes it from append_images
+                bar.advance(1)
+                for frame in rest:
+                    yield frame
+                    bar.advance(1)
+
+            rest = counted(frames[1:]) if show_progress else frames[1:]
+            frames[0].save(staging, format="GIF", save_all=True, append_images=rest, duration=max(20, round(1000 / fps)), loop=0, optimize=False)
+        os.replace(staging, out)
+    finally:
+        staging.unlink(missing_ok=True)
+    rate = float(np.mean(flags)) if bundle.familiarity_threshold is not None else None
+    return Replay(out, len(frames), total, rate)

@@ -1,0 +1,99 @@
+"""`pwconvert init`: a starter manifest that `wrap` accepts as it is, for a person to rename and refine.
+
+Discrete actions get one `class_mean` prototype each; each continuous action dimension gets a +1 and a -1
+prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
+bound), with the matching signs in W'. Action and feature names come from the environment where it has them
+(`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pwconvert.agents import load_or_suggest
+from pwconvert.manifest import AgentSpec, EnvSpec, default_name, parse_manifest
+from pwconvert.pipeline.envs import make_env, spaces_of
+
+KNOWN = {
+    "CartPole": (["push left", "push right"], ["cart position", "cart velocity", "pole angle", "pole angular velocity"]),
+    "LunarLander": (["do nothing", "fire left engine", "fire main engine", "fire right engine"],
+                    ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg down", "right leg down"]),
+    "LunarLanderContinuous": (["main engine", "side engines"],
+                              ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg down", "right leg down"]),
+    "Acrobot": (["torque -1", "no torque", "torque +1"], ["cos joint 1", "sin joint 1", "cos joint 2", "sin joint 2", "joint 1 velocity", "joint 2 velocity"]),
+    "MountainCar": (["push left", "no push", "push right"], ["position", "velocity"]),
+    "MountainCarContinuous": (["force"], ["position", "velocity"]),
+    "Pendulum": (["torque"], ["cos angle", "sin angle", "angular velocity"]),
+    "BipedalWalker": (["hip 1", "knee 1", "hip 2", "knee 2"], []),
+    "CarRacing": (["steering", "gas", "brake"], []),
+}
+
+
+def _names(env: object, env_id: str, count: int, features: int) -> tuple[list[str], list[str]]:
+    family = env_id.split("/")[-1].rsplit("-v", 1)[0]
+    actions, labels = KNOWN.get(family, ([], []))
+    meanings = getattr(getattr(env, "unwrapped", env), "get_action_meanings", None)
+    if callable(meanings):
+        actions = [m.lower().replace("_", " ") for m in meanings()]
+    actions = actions if len(actions) == count else [f"action {i}" for i in range(count)]
+    labels = labels if len(labels) == features else []
+    return actions, labels
+
+
+def _unique(names: list[str]) -> list[str]:
+    """Append a counter to repeated names (Atari has duplicate meanings in some games)."""
+    seen: dict[str, int] = {}
+    out = []
+    for name in names:
+        seen[name] = seen.get(name, 0) + 1
+        out.append(name if seen[name] == 1 else f"{name} {seen[name]}")
+    return out
+
+
+def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None) -> str:
+    """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent."""
+    env_spec = EnvSpec(env_id, kwargs or {})
+    env = make_env(env_spec)
+    observation, space = spaces_of(env, env_spec)
+    black_box, suggested = load_or_suggest(agent, AgentSpec(), observation, trust)
+    actions, labels = _names(env, env_id, space.size, int(np.prod(observation.shape)) if len(observation.shape) == 1 else -1)
+    env.close()
+    entries = []
+    if space.discrete:
+        for name in _unique(actions):
+            entries.append({"name": name, "prototypes": [{"name": f"typical '{name}' state", "weight": 1.0, "state": {"select": "class_mean"}}]})
+    else:
+        squashed = black_box.squash == "tanh" or (np.all(space.low == -1) and np.all(space.high == 1))
+        rest = np.clip(np.zeros(space.size), space.low, space.high)  # the other dimensions stay neutral
+        for i, name in enumerate(_unique(actions)):
+            high, low = rest.copy(), rest.copy()
+            high[i] = space.high[i] if np.isfinite(space.high[i]) else 1.0
+            low[i] = space.low[i] if np.isfinite(space.low[i]) else -1.0
+            entries.append({
+                "name": name,
+                "activation": "tanh" if squashed else "identity",
+                "prototypes": [
+                    {"name": f"{name} high", "weight": 1.0, "state": {"ideal": [float(v) for v in high]}},
+                    {"name": f"{name} low", "weight": -1.0, "state": {"ideal": [float(v) for v in low]}},
+                ],
+            })
+    manifest = {
+        "pwconvert": 1,
+        "name": default_name(env_id),
+        "agent": {"format": black_box.format, **({"head": black_box.head.name} if black_box.head is not None else {"latent": black_box.split.latent})},
+        "env": {"id": env_id, **({"kwargs": kwargs} if kwargs else {}), **({"observation_labels": labels} if labels else {})},
+        "data": {"episodes": 30, "seed": 0},
+        "actions": entries,
+    }
+    parse_manifest(manifest, Path("manifest.yaml"))  # what init writes, wrap must accept
+    header = (
+        f"# Starter pwconvert manifest for {agent.name} on {env_id}, written by `pwconvert init`.\n"
+        + (f"# The agent's output is not one final linear layer: z is taken from '{suggested}', the layer every path to\n"
+           "# its output passes through (`pwconvert inspect` lists the other candidates for agent.latent).\n" if suggested else "")
+        + "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
+        "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: class_mean}.\n"
+    )
+    return header + yaml.safe_dump(manifest, sort_keys=False, allow_unicode=True, width=120)

@@ -1,0 +1,287 @@
+"""Run a policy in the manifest's environment: collect the black box's data, or score any policy.
+
+Episode k is always reset with seed `seed + k`, whichever of the parallel environments runs it, so a dataset
+is the same whatever `num_envs` is, and any recorded state can be reproduced later by replaying its episode's
+recorded actions (that is how prototype frames are rendered without keeping every frame in memory).
+
+Observations are kept in the environment's own dtype (uint8 pixels stay uint8). Large ones (pixels) go to a
+memory-mapped file instead of memory, and a scoring run can skip them altogether (`keep_obs=False`), labelling the
+states it visits as it goes (`labelled`).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pwconvert.errors import EnvironmentSpecError
+from pwconvert.manifest import EnvSpec
+from pwconvert.pipeline.envs import make_env
+from pwconvert.pipeline.leftovers import remove_leftovers
+from pwconvert.progress import Progress
+from pwconvert.spaces import ActionSpace
+
+Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
+"""obs batch (B, *obs_shape) -> (env actions (B, ...), per-row extras such as latents)."""
+
+
+ON_DISK_ELEMENTS = 4096
+"""Observations with at least this many elements (pixels) are stored in a memory-mapped file."""
+
+
+class Rows:
+    """Read-only rows of an (N, ...) array kept on disk, in the order given: `rows[i]`, `rows[index_array]`.
+
+    Indexing reads just the rows asked for into a new array (positional reads, not a memory map, so the process
+    holds only what it asked for and its peak memory says so); the file goes when the object does.
+    """
+
+    def __init__(self, path: Path, dtype: np.dtype, shape: tuple[int, ...], order: np.ndarray, folder: Path) -> None:
+        self._file = open(path, "rb")  # noqa: SIM115 - closed by the finalizer, with the folder
+        self._order = order
+        self.dtype, self.shape, self.ndim = np.dtype(dtype), (len(order), *shape[1:]), len(shape)
+        self._row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        weakref.finalize(self, _close_and_remove, self._file, folder)
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def __getitem__(self, index):
+        rows = self._order[index]
+        single = np.ndim(rows) == 0
+        rows = np.atleast_1d(rows)
+        out = np.empty((len(rows), *self.shape[1:]), self.dtype)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        for i, row in enumerate(rows):
+            got = os.preadv(self._file.fileno(), [flat[i]], int(row) * self._row_bytes)
+            if got != self._row_bytes:
+                raise OSError(f"observation store {self._file.name}: row {int(row)} is short ({got} of {self._row_bytes} bytes)")
+        return out[0] if single else out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """All rows in memory (np.asarray(rows)): for small data sets and tests, not for a whole pixel dataset."""
+        return self[:] if dtype is None else self[:].astype(dtype)
+
+
+def _close_and_remove(file, folder: Path) -> None:
+    file.close()
+    shutil.rmtree(folder, True)
+
+
+def _env_call(spec: EnvSpec, slot: _Slot, what: str, call: Callable[[], Any]) -> Any:
+    """`call()`, with an exception from the environment turned into a message saying where it happened."""
+    try:
+        return call()
+    except Exception as exc:  # noqa: BLE001 - any failure inside the user's environment
+        raise EnvironmentSpecError(
+            f"env '{spec.id}' raised {type(exc).__name__}: {exc} in {what} (episode {slot.episode}, step {slot.step}). "
+            "The environment failed, not pwconvert: fix the environment, its env.kwargs or env.wrappers, and run again."
+        ) from exc
+
+
+STORE_PREFIX = "pwconvert-obs-"
+"""Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
+
+
+class _ObsStore:
+    """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
+
+    def __init__(self) -> None:
+        self.batches: list[np.ndarray] = []
+        self.folder: Path | None = None
+        self.file = None
+        self.count, self.sample = 0, None
+
+    def append(self, batch: np.ndarray) -> None:
+        if self.sample is None:
+            self.sample = batch[0]
+            if batch[0].size >= ON_DISK_ELEMENTS:
+                remove_leftovers(Path(tempfile.gettempdir()), STORE_PREFIX)  # stores of killed wraps
+                self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
+                self.file = open(self.folder / "obs.bin", "wb")
+        if self.file is not None:
+            self.file.write(np.ascontiguousarray(batch).tobytes())
+        else:
+            self.batches.append(batch)
+        self.count += len(batch)
+
+    def finish(self, order: np.ndarray) -> np.ndarray | Rows:
+        if self.file is None:
+            return np.concatenate(self.batches)[order]
+        self.file.close()
+        return Rows(self.folder / "obs.bin", self.sample.dtype, (self.count, *self.sample.shape), order, self.folder)
+
+
+@dataclass
+class Trajectories:
+    """Rows are states, ordered by (episode, step); `obs[i]` is the state in which `actions[i]` was taken."""
+
+    obs: np.ndarray | Rows | None  # (N, *obs_shape) in the env's dtype; None when not kept
+    actions: np.ndarray  # (N,) int64 or (N, M) float32
+    episode: np.ndarray  # (N,) int32, index into the per-episode arrays
+    step: np.ndarray  # (N,) int32
+    extras: dict[str, np.ndarray]  # (N, ...) each, from the policy
+    episode_seeds: np.ndarray  # (E,)
+    episode_returns: np.ndarray  # (E,) float64
+    episode_lengths: np.ndarray  # (E,)
+    episode_complete: np.ndarray  # (E,) bool: ended by the env, not cut by a step budget
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def return_stats(self) -> dict[str, float] | None:
+        """Mean and standard error of the return over complete episodes (None if none completed)."""
+        returns = self.episode_returns[self.episode_complete]
+        if len(returns) == 0:
+            return None
+        se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
+        return {"mean": float(np.mean(returns)), "se": se}
+
+
+def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
+    """`policy`, with the black box's own action (and output) on every state it meets kept as extras['reference']
+    (and extras['reference_outputs'])."""
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        chosen, extras = policy(obs)
+        reference, theirs = black_box.act(obs, actions)
+        return chosen, {**extras, "reference": reference, "reference_outputs": theirs["outputs"]}
+
+    return act
+
+
+@dataclass
+class _Slot:
+    env: object
+    obs: np.ndarray | None = None  # as the env returned it
+    episode: int = -1
+    step: int = 0
+    total: float = 0.0
+
+
+def run_episodes(
+    spec: EnvSpec,
+    policy: Policy,
+    seed: int,
+    episodes: int | None = None,
+    steps: int | None = None,
+    num_envs: int = 8,
+    progress: Progress | None = None,
+    keep_obs: bool = True,
+) -> Trajectories:
+    """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call."""
+    if (episodes is None) == (steps is None):
+        raise ValueError("give exactly one of episodes and steps")
+    width = min(num_envs, episodes) if episodes is not None else num_envs
+    slots = [_Slot(make_env(spec)) for _ in range(width)]
+    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": []}
+    store = _ObsStore() if keep_obs else None
+    extras: dict[str, list[np.ndarray]] = {}
+    seeds: list[int] = []
+    returns: list[float] = []
+    lengths: list[int] = []
+    complete: list[bool] = []
+    collected = 0
+
+    def start(slot: _Slot) -> bool:
+        if episodes is not None and len(seeds) >= episodes:
+            return False
+        if steps is not None and collected >= steps:
+            return False
+        slot.episode, slot.step, slot.total = len(seeds), 0, 0.0
+        seeds.append(seed + slot.episode)
+        returns.append(0.0)
+        lengths.append(0)
+        complete.append(False)
+        slot.obs, _ = _env_call(spec, slot, "reset", lambda: slot.env.reset(seed=seeds[-1]))
+        return True
+
+    def _finish(slot: _Slot) -> None:
+        returns[slot.episode], lengths[slot.episode] = float(slot.total), slot.step
+
+    active = [s for s in slots if start(s)]
+    while active:
+        raw = np.stack([s.obs for s in active])  # the env's dtype: each policy casts to what its model takes
+        actions, info = policy(raw)
+        if store is not None:
+            store.append(raw)
+        rows["actions"].append(actions)
+        rows["episode"].append(np.array([s.episode for s in active], np.int32))
+        rows["step"].append(np.array([s.step for s in active], np.int32))
+        for key, value in info.items():
+            extras.setdefault(key, []).append(value)
+        collected += len(active)
+        still = []
+        # Python ints for Discrete (what gymnasium expects), rows of the array for Box
+        for slot, action in zip(active, actions.tolist() if actions.ndim == 1 else actions):
+            slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
+            slot.step += 1
+            slot.total += reward
+            if terminated or truncated:
+                complete[slot.episode] = True
+                _finish(slot)
+                if progress is not None and episodes is not None:
+                    progress.advance(1)
+                if start(slot):
+                    still.append(slot)
+            elif steps is None or collected < steps:
+                still.append(slot)
+            else:
+                _finish(slot)  # cut by the step budget
+        if progress is not None and steps is not None:
+            progress.advance(len(active))
+        active = still
+    for slot in slots:
+        slot.env.close()
+    episode = np.concatenate(rows["episode"])
+    step = np.concatenate(rows["step"])
+    order = np.lexsort((step, episode))
+    return Trajectories(
+        obs=store.finish(order) if store is not None else None,
+        actions=np.concatenate(rows["actions"])[order],
+        episode=episode[order],
+        step=step[order],
+        extras={k: np.concatenate(v)[order] for k, v in extras.items()},
+        episode_seeds=np.array(seeds, np.int64),
+        episode_returns=np.array(returns, np.float64),
+        episode_lengths=np.array(lengths, np.int64),
+        episode_complete=np.array(complete, bool),
+    )
+
+
+def random_policy(action_space: ActionSpace, seed: int) -> Policy:
+    """Uniformly random actions, seeded; an unbounded side of a Box draws from [-1, 1] instead."""
+    rng = np.random.default_rng(seed)
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        if action_space.discrete:
+            return rng.integers(action_space.start, action_space.start + action_space.size, len(obs)), {}
+        low, high = action_space.low, action_space.high
+        draw = rng.uniform(np.where(np.isfinite(low), low, -1), np.where(np.isfinite(high), high, 1), (len(obs), action_space.size))
+        return draw.astype(np.float32), {}
+
+    return act
+
+
+def replay_frame(spec: EnvSpec, data: Trajectories, row: int) -> np.ndarray | None:
+    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges."""
+    episode, step = int(data.episode[row]), int(data.step[row])
+    env = make_env(spec, render=True)
+    try:
+        obs, _ = env.reset(seed=int(data.episode_seeds[episode]))
+        for action in data.actions[(data.episode == episode) & (data.step < step)]:
+            obs, *_ = env.step(action.item() if data.actions.ndim == 1 else action)
+        if not np.allclose(np.asarray(obs, np.float32), data.obs[row], rtol=1e-5, atol=1e-6):
+            return None  # the environment is not deterministic under its seed
+        frame = env.render()
+    finally:
+        env.close()
+    return np.asarray(frame, dtype=np.uint8) if frame is not None else None

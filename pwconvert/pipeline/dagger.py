@@ -1,0 +1,116 @@
+"""DAgger for the wrapper (Ross et al., 2011): let it drive, have the black box label what it visits, retrain.
+
+Imitation on the black box's own states leaves the wrapper unsure on the states its own small errors lead to, and
+those errors compound once it drives (most of all for value-based agents, whose action values are often near-tied).
+Each round the current wrapper plays fresh episodes, its on-policy agreement is measured on them before they are
+trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds stop
+when agreement no longer improves, and the most faithful wrapper measured is kept. The held-out black-box episodes
+are never trained on, so the held-out figures and the export check stay honest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from pwconvert.agents import BlackBox
+from pwconvert.manifest import Manifest
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.collect import Policy, run_episodes
+from pwconvert.pipeline.fidelity import better, on_policy
+from pwconvert.pipeline.model import ExportedPolicy, PWNet
+from pwconvert.pipeline.train import Splits, TrainResult, train_pwnet
+from pwconvert.progress import Progress
+
+SEED_OFFSET = 200_000
+"""Round r's episodes are seeded from data.seed + SEED_OFFSET + r * ROUND_SEEDS: apart from the data's and evaluation's."""
+ROUND_SEEDS = 10_000
+
+
+@dataclass
+class DaggerResult:
+    trained: TrainResult
+    """The most faithful wrapper measured."""
+    rounds: list[dict[str, Any]] = field(default_factory=list)
+    """Per measurement: the round, its wrapper's on-policy fidelity, the states it added, its mean reward."""
+    kept: int = 0
+    """The round whose wrapper was kept (0: the first fit)."""
+
+
+def episodes_per_round(manifest: Manifest) -> int:
+    if manifest.training.dagger_episodes is not None:
+        return manifest.training.dagger_episodes
+    return max(4, manifest.data.episodes) if manifest.data.episodes is not None else 10
+
+
+def wrapper_policy(model: PWNet, black_box: BlackBox, actions: ActionMap) -> Policy:
+    """The torch wrapper on the black box's latents, with the black box's own action kept as the label."""
+    policy = ExportedPolicy(model, actions).eval()
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        reference, extras = black_box.act(obs, actions)
+        with torch.no_grad():
+            ours = policy.reference(torch.as_tensor(extras["latents"]))[0].numpy()
+        return ours, {"latents": extras["latents"], "reference": reference, "reference_outputs": extras["outputs"]}
+
+    return act
+
+
+def dagger(
+    first: TrainResult,
+    prototype_latents: np.ndarray,
+    weights: np.ndarray,
+    activations: tuple[str, ...],
+    latents: np.ndarray,
+    targets: np.ndarray,
+    splits: Splits,
+    manifest: Manifest,
+    black_box: BlackBox,
+    actions: ActionMap,
+    show_progress: bool = False,
+) -> DaggerResult:
+    """Up to `training.dagger` rounds of drive, label, aggregate and retrain after the first fit."""
+    config = manifest.training
+    if config.dagger == 0:
+        return DaggerResult(first)
+    per_round = episodes_per_round(manifest)
+    rng = np.random.default_rng(config.seed)
+    current, best, best_score = first, first, None
+    result = DaggerResult(first)
+    train_rows, val_rows = [splits.train], [splits.val]
+    with Progress("DAgger", total=(config.dagger + 1) * per_round, enabled=show_progress) as bar:
+        for round_ in range(config.dagger + 1):
+            seed = manifest.data.seed + SEED_OFFSET + round_ * ROUND_SEEDS
+            visited = run_episodes(manifest.env, wrapper_policy(current.model, black_box, actions), seed=seed, episodes=per_round,
+                                   num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+            score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values)
+            stats = visited.return_stats()
+            result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})
+            if not better(score["metric"], score["value"], best_score):
+                break  # no better than the wrapper kept: more rounds of the same would not help
+            best, best_score, result.kept = current, score["value"], round_
+            if round_ == config.dagger or (score["metric"] == "accuracy" and score["value"] == 1.0):
+                break
+            new = len(latents) + np.arange(len(visited))
+            latents = np.concatenate([latents, visited.extras["latents"]])
+            targets = np.concatenate([targets, actions.normalized(visited.extras["reference"])])
+            val_episodes = _validation_episodes(per_round, config.validation, rng)
+            in_val = np.isin(visited.episode, val_episodes)
+            train_rows.append(new[~in_val])
+            val_rows.append(new[in_val])
+            aggregated = Splits(np.concatenate(train_rows), np.concatenate(val_rows), splits.test, splits.unit)
+            current = train_pwnet(prototype_latents, weights, activations, latents, targets, aggregated, replace(config, seed=config.seed + round_ + 1), actions, start=current.model)
+            result.rounds[-1]["train_seconds"] = current.seconds
+    result.trained = best
+    return result
+
+
+def _validation_episodes(count: int, share: float, rng: np.random.Generator) -> np.ndarray:
+    """Which of a round's episodes validate rather than train (as many as the data's validation share, one at least)."""
+    n = int(round(share * count))
+    if share > 0 and n == 0 and count >= 3:
+        n = 1
+    return rng.permutation(count)[:n]

@@ -1,0 +1,97 @@
+"""`pwconvert evaluate`: reward of a bundle's ONNX policy in its environment, beside the black box's, and fidelity.
+
+The bundle runs through `pwconvert.runtime` (16 environments per onnxruntime call); with an agent, the black box runs
+on the same seeds and labels the states the bundle visits. Everything follows from (bundle, agent, episodes, seed):
+the same arguments give the same numbers. The default seed is the one `wrap` evaluates with (far from the data
+seeds), so a default evaluation reproduces wrap's figures. The result is recorded in the bundle's metrics (re-hashed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
+from pwconvert.pipeline.package import refresh
+from pwconvert.progress import Progress, status
+from pwconvert.runtime import Bundle, familiarity_scores
+from pwconvert.runtime.integrity import sha256_file
+
+EVALUATION_FORMAT = 1
+NUM_ENVS = 16
+RECORDED = "metrics.evaluate in bundle.json (re-hashed), README.md and report.html"
+"""What `record` rewrites in the bundle (pwconvert.pipeline.package.refresh), for the line the CLI prints."""
+
+
+def _rewards(data: Trajectories) -> dict[str, Any]:
+    return {**(data.return_stats() or {"mean": float("nan"), "se": float("nan")}), "returns": [float(r) for r in data.episode_returns]}
+
+
+def evaluate_bundle(
+    path: str | Path,
+    agent: str | Path | None = None,
+    episodes: int = 30,
+    seed: int = 1_000_000,
+    trust: bool = False,
+    vecnormalize: str | Path | None = None,
+    record: bool = True,
+    show_progress: bool = False,
+) -> dict[str, Any]:
+    """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate."""
+    path = Path(path)
+    bundle = Bundle.load(path)
+    env = EnvSpec.from_json(bundle.meta["env"])
+    threshold = bundle.familiarity_threshold
+
+    def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        out = bundle.run(obs)
+        return out["action"], {"familiarity": familiarity_scores(out["similarities"])}
+
+    black_box = None
+    if agent is not None:
+        with status("loading the agent", show_progress):
+            black_box = _black_box(Path(agent), bundle, trust, vecnormalize)
+    if black_box is not None:
+        policy = labelled(policy, black_box, black_box.action_map(bundle.action_space))
+    with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
+        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
+        result: dict[str, Any] = {
+            "pwconvert_evaluation": EVALUATION_FORMAT,
+            "bundle": bundle.meta["name"],
+            "env": env.id,
+            "episodes": episodes,
+            "seed": seed,
+            "states": len(ours),
+            "bundle_reward": _rewards(ours),
+            "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
+        }
+        if black_box is not None:
+            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar))
+    if record:
+        meta = dict(bundle.meta)
+        meta["metrics"] = {**meta["metrics"], "evaluate": result}
+        refresh(path, meta)
+    return result
+
+
+def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Path | None):
+    from pwconvert.agents import load_black_box
+
+    source = bundle.meta["source_agent"]
+    spec = AgentSpec.from_source(source)
+    return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
+
+
+def _against_black_box(agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress) -> dict[str, Any]:
+    actions = black_box.action_map(bundle.action_space)
+    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
+    metric = "accuracy" if bundle.action_space.discrete else "mse"
+    digest = sha256_file(agent)
+    return {
+        "agent": {"file": agent.name, "sha256": digest, "is_source": digest == bundle.meta["source_agent"]["sha256"]},
+        "black_box_reward": _rewards(theirs),
+        "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, ours.extras["reference"]), "on": "states the bundle visits"},
+    }

@@ -1,0 +1,213 @@
+"""Train the PW-Net heads to imitate the black box, on cached latents only (the encoder is frozen).
+
+Loss as in the paper: cross-entropy against the black box's action for discrete action spaces, MSE against
+its action for continuous ones. Data is split by episode, so the held-out fidelity is measured on whole
+episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pwconvert.manifest import TrainingConfig
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.model import PWNet
+from pwconvert.progress import Progress
+
+_EVAL_CHUNK = 65536
+_MIN_EPISODES_FOR_EPISODE_SPLIT = 5
+_BLOCKS = 10
+
+
+@dataclass(frozen=True)
+class Splits:
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+    unit: str
+    """'episode', or 'block' (contiguous tenths of the data) when there are too few episodes."""
+
+
+def split_rows(episode: np.ndarray, holdout: float, validation: float, seed: int) -> Splits:
+    """Row indices of the train, validation and held-out test sets, by whole episodes."""
+    episodes = np.unique(episode)
+    if len(episodes) >= _MIN_EPISODES_FOR_EPISODE_SPLIT:
+        unit, groups = "episode", [np.flatnonzero(episode == e) for e in episodes]
+    else:
+        unit, groups = "block", np.array_split(np.arange(len(episode)), _BLOCKS)
+    order = np.random.default_rng(seed).permutation(len(groups))
+    n_test = max(1, int(round(holdout * len(groups))))
+    n_val = int(round(validation * len(groups)))
+    if validation > 0 and n_val == 0 and len(groups) - n_test >= 3:
+        n_val = 1
+    pick = lambda ids: np.sort(np.concatenate([groups[i] for i in ids])) if len(ids) else np.zeros(0, np.int64)  # noqa: E731
+    return Splits(
+        train=pick(order[n_test + n_val :]), val=pick(order[n_test : n_test + n_val]), test=pick(order[:n_test]), unit=unit
+    )
+
+
+@dataclass
+class TrainResult:
+    model: PWNet
+    metric: str
+    """'accuracy' (discrete) or 'mse' (continuous), against the black box's action."""
+    fidelity: dict[str, float]
+    """The metric on each split: train, val (when used) and test (held out)."""
+    best_epoch: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    seconds: float = 0.0
+    steps: int = 0
+    """Optimizer steps taken."""
+    stopped: str = ""
+    """Why training stopped: 'epochs', 'patience', 'max_steps' or 'max_seconds'."""
+
+
+def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap) -> tuple[float, float]:
+    """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks."""
+    hits, sq_err, loss, n = 0.0, 0.0, 0.0, len(z)
+    if n == 0:
+        return float("nan"), float("nan")
+    discrete = actions.space.discrete
+    if not discrete:
+        low, high = torch.as_tensor(actions.space.low), torch.as_tensor(actions.space.high)
+        offset, scale = torch.as_tensor(actions.offset), torch.as_tensor(actions.scale)
+    with torch.no_grad():
+        for start in range(0, n, _EVAL_CHUNK):
+            values, _ = model(z[start : start + _EVAL_CHUNK])
+            target = targets[start : start + _EVAL_CHUNK]
+            loss += float(_loss(model, values, target, discrete)) * len(target)
+            if discrete:
+                hits += float((values.argmax(dim=-1) == target).sum())
+            else:
+                ours = torch.minimum(torch.maximum(offset + scale * model.activate(values), low), high)
+                sq_err += float((ours - (offset + scale * target)).pow(2).mean(dim=1).sum())
+    return (hits / n if discrete else sq_err / n), loss / n
+
+
+def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
+    if discrete:
+        return F.cross_entropy(values, target)
+    return F.mse_loss(model.activate(values), target)
+
+
+def _better(metric: str, score: tuple[float, float], best: tuple[float, float] | None) -> bool:
+    """(metric, loss) against the best so far: the metric decides, the loss breaks ties (accuracy saturates)."""
+    if best is None:
+        return True
+    if score[0] != best[0]:
+        return score[0] > best[0] if metric == "accuracy" else score[0] < best[0]
+    return score[1] < best[1]
+
+
+IMPROVEMENT = 1e-3
+"""A validation loss counts as improved when it falls below the best so far by this fraction."""
+
+
+@contextlib.contextmanager
+def _threads(count: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def train_pwnet(
+    prototype_latents: np.ndarray,
+    weights: np.ndarray,
+    activations: tuple[str, ...],
+    latents: np.ndarray,
+    targets: np.ndarray,
+    splits: Splits,
+    config: TrainingConfig,
+    actions: ActionMap,
+    show_progress: bool = False,
+    start: PWNet | None = None,
+) -> TrainResult:
+    """Train the heads with Adam and exponential learning-rate decay until validation stops improving.
+
+    `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
+    follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
+    for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
+    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds).
+    """
+    with _threads(config.threads):
+        started = time.perf_counter()
+        torch.manual_seed(config.seed)
+        generator = torch.Generator().manual_seed(config.seed)
+        model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
+        if start is not None:
+            model.heads.load_state_dict(start.heads.state_dict())
+        optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
+        schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+        z = torch.as_tensor(latents, dtype=torch.float32)
+        y = torch.as_tensor(targets)
+        z_train, y_train = z[splits.train], y[splits.train]
+        z_val, y_val = z[splits.val], y[splits.val]
+        discrete = actions.space.discrete
+        metric = "accuracy" if discrete else "mse"
+        history: list[dict[str, float]] = []
+        best_score, best_epoch, best_state = None, 0, None
+        best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
+        total_epochs = config.epochs or max(1, -(-config.max_steps // max(1, -(-len(z_train) // config.batch_size))))
+        with Progress("training", total=total_epochs, enabled=show_progress) as bar:
+            while not stopped:
+                epoch += 1
+                model.train()
+                epoch_started = time.perf_counter()
+                order = torch.randperm(len(z_train), generator=generator)
+                total = 0.0
+                for batch in order.split(config.batch_size):
+                    values, _ = model(z_train[batch])
+                    loss = _loss(model, values, y_train[batch], discrete)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    total += loss.item() * len(batch)
+                    steps += 1
+                    if steps >= config.max_steps:
+                        break
+                schedule.step()
+                model.eval()
+                entry = {"epoch": epoch, "train_loss": total / max(1, len(z_train)), "seconds": time.perf_counter() - epoch_started}
+                status = f"loss {entry['train_loss']:.4f}"
+                watched = entry["train_loss"]
+                if len(z_val):
+                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
+                    status += f"  val {metric} {entry['val_' + metric]:.4f}"
+                    watched = entry["val_loss"]
+                    if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
+                        best_score, best_epoch = (entry["val_" + metric], entry["val_loss"]), epoch
+                        best_state = copy.deepcopy(model.heads.state_dict())
+                since = 0 if watched < best_loss * (1 - IMPROVEMENT) else since + 1
+                best_loss = min(best_loss, watched)
+                history.append(entry)
+                bar.advance(1, status=status)
+                if config.epochs is not None:
+                    stopped = "epochs" if epoch >= config.epochs else ""
+                elif since >= config.patience:
+                    stopped = "patience"
+                if steps >= config.max_steps:
+                    stopped = "max_steps"
+                elif config.max_seconds is not None and time.perf_counter() - started >= config.max_seconds:
+                    stopped = "max_seconds"
+        if best_state is not None:
+            model.heads.load_state_dict(best_state)
+        else:
+            best_epoch = epoch
+        model.eval()
+        model.cache_prototypes()
+        scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
+        if len(z_val):
+            scores["val"] = fidelity(model, z_val, y_val, actions)[0]
+        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped)

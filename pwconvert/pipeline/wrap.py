@@ -1,0 +1,244 @@
+"""`pwconvert wrap`: black box + manifest -> a validated `NAME.pwnet/` bundle.
+
+load -> check the split on real states -> collect -> select prototypes -> train heads on cached latents ->
+export one ONNX graph and compare it with torch -> score it in the environment -> write, validate, move
+into place. Nothing is written under the output directory unless every step succeeds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import resource
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pwconvert import BUNDLE_FORMAT_VERSION
+from pwconvert.agents import BlackBox, load_black_box
+from pwconvert.errors import ValidationFailed
+from pwconvert.explain.card import render_model_card
+from pwconvert.explain.pictures import prototype_sheet
+from pwconvert.explain.report import render_report
+from pwconvert.explain.views import prototype_image
+from pwconvert.manifest import Manifest, load_manifest
+from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
+from pwconvert.pipeline.dagger import dagger
+from pwconvert.pipeline.envs import can_render, make_env, spaces_of
+from pwconvert.pipeline.export import (
+    ExportCheck,
+    LatentProbe,
+    check_export,
+    export_policy,
+)
+from pwconvert.pipeline.fidelity import on_policy
+from pwconvert.pipeline.load import check_against_env
+from pwconvert.pipeline.model import ExportedPolicy
+from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
+from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
+from pwconvert.pipeline.select import check_manifest, select_prototypes
+from pwconvert.pipeline.sources import collect_black_box
+from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
+from pwconvert.pipeline.validate import Report, validate_bundle
+from pwconvert.progress import Progress, status
+from pwconvert.runtime import familiarity_scores
+from pwconvert.runtime.integrity import MODEL_CARD, REPORT, SHEET
+from pwconvert.runtime.sessions import input_dtype, make_session, tune_session_options
+
+CHECK_STATES = 3000
+"""Held-out states the exported graph is compared with torch on (evenly spread over the held-out episodes)."""
+CALIBRATION_STATES = 5000
+"""Held-out states the familiarity threshold is calibrated on."""
+FAMILIARITY_TARGET = 0.05
+"""Share of in-distribution states that may be flagged unfamiliar."""
+FAMILIARITY_QUANTILE = 0.025
+"""The threshold's quantile on the calibration states: under the target, since new episodes vary more."""
+
+
+@dataclass
+class WrapResult:
+    bundle: Path
+    metric: str
+    fidelity: dict[str, float]
+    evaluation: dict[str, Any] | None
+    export: ExportCheck
+    validation: Report
+    timings: dict[str, float] = field(default_factory=dict)
+    """Wall seconds per stage."""
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)
+    """The process's peak resident memory when each stage ended (monotone: a peak so far)."""
+    dagger: list[dict[str, Any]] = field(default_factory=list)
+    """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
+
+
+class _Stages:
+    """Wall time and peak memory per stage, for the final table."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.peak_rss_mb: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
+            self.peak_rss_mb[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def wrap(
+    agent: str | Path,
+    manifest_path: str | Path,
+    out_dir: str | Path = "out",
+    seed: int | None = None,
+    trust: bool = False,
+    show_progress: bool = False,
+    vecnormalize: str | Path | None = None,
+    force: bool = False,
+) -> WrapResult:
+    """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
+
+    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
+    """
+    stage = _Stages()
+    manifest = load_manifest(manifest_path)
+    if seed is not None:
+        manifest = manifest.with_seed(seed)
+    check_output(Path(out_dir), manifest.name, force)
+    env = make_env(manifest.env)
+    observation, action_space = spaces_of(env, manifest.env)
+    renders = can_render(env)
+    env.close()
+    check_manifest(manifest, observation, action_space)
+
+    with stage("load"), status("loading the agent and checking the split", show_progress):
+        black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize)
+        split_diff = check_against_env(black_box, manifest, observation, action_space)
+    actions = black_box.action_map(action_space)
+
+    with stage("collect"):
+        data = collect_black_box(black_box, manifest, actions, show_progress)
+    splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
+
+    with stage("select"):
+        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation)
+        prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
+    weights = np.zeros((action_space.size, len(prototypes)), np.float32)  # W' (M, P)
+    for j, proto in enumerate(prototypes):
+        weights[proto.action, j] = proto.spec.weight
+    activations = () if action_space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
+
+    latents, targets = data.extras["latents"], actions.normalized(data.actions)
+    with stage("train"):
+        first = train_pwnet(prototype_latents, weights, activations, latents, targets, splits, manifest.training, actions, show_progress)
+    with stage("dagger"):
+        rounds = dagger(first, prototype_latents, weights, activations, latents, targets, splits, manifest, black_box, actions, show_progress)
+    trained = rounds.trained
+    policy = ExportedPolicy(trained.model, actions).eval()
+
+    with stage("export"), status("exporting ONNX and checking it against torch", show_progress):
+        model = export_policy(black_box, policy, graph_metadata(manifest, prototypes, action_space, observation.shape), uint8_input=observation.dtype == "uint8")
+        probe = LatentProbe(model)
+        export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
+        session_options, latencies = tune_session_options(model.SerializeToString(), observation.shape)
+        familiarity = _calibrate_familiarity(probe, data, splits)
+
+    evaluation = None
+    if manifest.evaluation.episodes > 0:
+        with stage("evaluate"):
+            evaluation = _evaluate(model, black_box, manifest, actions, familiarity["threshold"], show_progress)
+
+    run = WrapRun(
+        manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
+        export_check, evaluation, session_options, latencies, familiarity,
+    )
+    with stage("bundle"):
+        meta = bundle_meta(run)
+        images = {
+            entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
+            for entry, proto in zip(meta["prototypes"], prototypes)
+        }
+        images[SHEET] = prototype_sheet(
+            f"{manifest.name}: the prototypes behind each action",
+            [a.name for a in manifest.actions],
+            [(proto.action, proto.spec.name, proto.spec.weight, images[entry["image"]]) for entry, proto in zip(meta["prototypes"], prototypes)],
+        )
+        contents = BundleContents(
+            name=manifest.name,
+            meta=meta,
+            model=model,
+            weights=weight_tensors(run),
+            weights_metadata={"format": f"pwconvert-pwnet-{BUNDLE_FORMAT_VERSION}", "similarity_eps": repr(manifest.training.eps)},
+            test_vectors=test_vectors(run),
+            images=images,
+            arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
+            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET)},
+        )
+        reports: list[Report] = []
+
+        def gate(staging: Path) -> None:
+            with stage("validate"):
+                reports.append(validate_bundle(staging))
+            if not reports[-1].passed:
+                raise ValidationFailed("the bundle pwconvert built fails its own validation, so it was not written:\n" + reports[-1].text())
+
+        final = write_bundle(Path(out_dir), contents, check=gate, force=force)
+    stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
+    reports[-1].path = final
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds)
+
+
+def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
+    """At most `limit` of `rows`, evenly spread (pixel states are costly to push through the graph by thousands)."""
+    return rows if len(rows) <= limit else rows[np.linspace(0, len(rows) - 1, limit).astype(int)]
+
+
+def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Splits) -> dict[str, Any]:
+    """The familiarity threshold: a low quantile of the scores of the held-out states the black box visited.
+
+    All held-out episodes (validation and test) calibrate it, at a quantile a little under the target rate so that
+    new in-distribution episodes stay within the target; `wrap`'s evaluation measures that rate on fresh seeds.
+    """
+    rows = _spread(np.concatenate([splits.val, splits.test]), CALIBRATION_STATES)
+    scores = familiarity_scores(probe.run(data.obs[rows])[1]["similarities"])
+    return {
+        "score": "mean similarity to the prototypes",
+        "threshold": float(np.quantile(scores, FAMILIARITY_QUANTILE)),
+        "target_rate": FAMILIARITY_TARGET,
+        "calibration_quantile": FAMILIARITY_QUANTILE,
+        "calibration_states": int(len(rows)),
+        "calibration_episodes": int(len(np.unique(data.episode[rows]))),
+    }
+
+
+def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, threshold: float, show_progress: bool) -> dict[str, Any]:
+    """Reward of the exported graph and of the black box on the same fresh seeds; fidelity and familiarity where the graph goes."""
+    session = make_session(model.SerializeToString())
+    feed = input_dtype(session)
+    spec = manifest.evaluation
+
+    def ours_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        action, sims = session.run(["action", "similarities"], {"obs": obs.astype(feed, copy=False)})
+        return action, {"familiarity": familiarity_scores(sims)}
+
+    with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
+        ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,
+                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+        theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes,
+                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+    return {
+        "episodes": spec.episodes,
+        "seed": spec.seed,
+        "pwnet": ours.return_stats(),
+        "black_box": theirs.return_stats(),
+        "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
+        "on_policy": on_policy(actions.space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values),
+        "visited_states": len(ours),
+        "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)),
+    }
