@@ -52,9 +52,9 @@ def run() -> dict:
     from pwconvert.agents import load_black_box
     from pwconvert.agents.sb3 import rebuild
     from pwconvert.agents.torch_agents import load_torchscript
-    from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import load_manifest
-    from pwconvert.rollout import run_episodes
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.envs import make_env, spaces_of
 
     results = {}
     for name, agent in CASES:

@@ -55,8 +55,8 @@ def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]
 
 def _drive(policy, data, seed: int) -> dict:
     """Run `policy` (obs -> (action, extras with the black box's labels)) for EPISODES episodes."""
-    from pwconvert.fidelity import on_policy
-    from pwconvert.rollout import run_episodes
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.fidelity import on_policy
 
     visited = run_episodes(data.manifest.env, policy, seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
     score = on_policy(data.actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], data.black_box.q_values)
@@ -74,8 +74,8 @@ def _reference_policy(model, data):
 
 
 def _case(data) -> dict:
-    from pwconvert.dagger import dagger, wrapper_policy
-    from pwconvert.rollout import run_episodes
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.dagger import dagger, wrapper_policy
 
     config, splits = data.manifest.training, data.splits
     seed = data.manifest.evaluation.seed
@@ -108,7 +108,7 @@ def _case(data) -> dict:
 
 
 def _train(data, config):
-    from pwconvert.train import train_pwnet
+    from pwconvert.pipeline.train import train_pwnet
 
     return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions)
 

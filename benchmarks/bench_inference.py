@@ -36,7 +36,7 @@ def cnn_case(folder: Path) -> tuple[Path, Path]:
     import gymnasium as gym
     from stable_baselines3 import PPO
 
-    from pwconvert.wrap import wrap
+    from pwconvert.pipeline.wrap import wrap
 
     agent = folder / "carracing_cnn.zip"
     PPO("CnnPolicy", gym.make("CarRacing-v3"), n_steps=64, batch_size=32, seed=0, verbose=0).save(agent)
@@ -46,7 +46,7 @@ def cnn_case(folder: Path) -> tuple[Path, Path]:
 
 def black_box_graph(black_box, space) -> onnx.ModelProto:
     """The agent alone as an app would deploy it: encoder, its own head, then argmax or clipping to the bounds."""
-    from pwconvert.export import join
+    from pwconvert.pipeline.export import join
 
     inits = [numpy_helper.from_array(black_box.head.weight, "W"), numpy_helper.from_array(black_box.head.bias, "b")]
     nodes = [helper.make_node("Gemm", ["z", "W", "b"], ["action_values"], transB=1)]
@@ -70,7 +70,7 @@ def black_box_graph(black_box, space) -> onnx.ModelProto:
 
 def fixed_cost_us() -> float:
     """What onnxruntime costs per call for a graph that does nothing (one Identity on a (1, 4) input)."""
-    from pwconvert.runtime import make_session
+    from pwconvert.runtime.sessions import make_session
 
     graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "identity",
                               [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, ["b", 4])], [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["b", 4])])
@@ -91,7 +91,7 @@ def node_profile(model: Path, space, runs: int = 3000) -> dict[str, object]:
     options.enable_profiling = True
     options.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
     session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
-    from pwconvert.runtime import input_dtype
+    from pwconvert.runtime.sessions import input_dtype
 
     feed = {"obs": random_observations(space, 1).astype(input_dtype(session))}
     for _ in range(runs):
@@ -114,13 +114,14 @@ def measure(agent_path: Path, bundle_path: Path) -> dict:
     from pwconvert.agents.sb3 import rebuild
     from pwconvert.agents.torch_agents import load_torchscript
     from pwconvert.manifest import AgentSpec
-    from pwconvert.runtime import Bundle, input_dtype, make_session
+    from pwconvert.runtime import Bundle
+    from pwconvert.runtime.sessions import input_dtype, make_session
 
     bundle = Bundle.load(bundle_path)
     black_box = load_black_box(agent_path, AgentSpec(head=bundle.meta["source_agent"]["head"]), bundle.observation_space)
     alone_model = black_box_graph(black_box, bundle.action_space)
     if bundle.input_dtype == np.uint8:  # the same input as the bundle: the env's frames, cast inside the graph
-        from pwconvert.export import take_uint8
+        from pwconvert.pipeline.export import take_uint8
 
         alone_model = take_uint8(alone_model)
     alone = alone_model.SerializeToString()
@@ -162,7 +163,8 @@ def random_observations(space, batch: int) -> np.ndarray:
 
 def run(bundles: dict[str, Path], cnn: tuple[Path, Path] | None = None) -> dict:
     """`bundles` maps each example to its wrapped bundle; `cnn` is (agent, bundle) of a CnnPolicy agent."""
-    from pwconvert.runtime import SESSION_OPTIONS, Bundle
+    from pwconvert.runtime import Bundle
+    from pwconvert.runtime.sessions import SESSION_OPTIONS
 
     results = {"session_options": SESSION_OPTIONS, "fixed_cost_us": fixed_cost_us()}
     cases = [(EXAMPLES / name / agent, bundles[name]) for name, agent in CASES] + ([cnn] if cnn else [])

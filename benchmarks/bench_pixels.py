@@ -38,7 +38,7 @@ SWEEP_SIZES = (16, 32, 50, 64)
 
 
 def black_box_alone(black_box, bundle) -> bytes:
-    from pwconvert.export import take_uint8
+    from pwconvert.pipeline.export import take_uint8
 
     model = bench_inference.black_box_graph(black_box, bundle.action_space)
     return (take_uint8(model) if bundle.input_dtype == np.uint8 else model).SerializeToString()
@@ -48,8 +48,8 @@ def sized_bundle(black_box, bundle, size: int) -> bytes:
     """The bundle's graph with heads of `size` units, initialised as training starts them."""
     from safetensors.numpy import load_file
 
-    from pwconvert.export import export_policy
-    from pwconvert.model import ExportedPolicy, PWNet
+    from pwconvert.pipeline.export import export_policy
+    from pwconvert.pipeline.model import ExportedPolicy, PWNet
 
     meta = bundle.meta
     weights = torch.from_numpy(load_file(str(bundle.path / "weights.safetensors"))["weights"])
@@ -62,7 +62,7 @@ def sized_bundle(black_box, bundle, size: int) -> bytes:
 
 
 def compare(bundle_model, alone: bytes, obs: np.ndarray, threads: int) -> dict[str, float]:
-    from pwconvert.runtime import make_session
+    from pwconvert.runtime.sessions import make_session
 
     ours, theirs = (make_session(m, {"intra_op_num_threads": threads}) for m in (bundle_model, alone))
     feed = {"obs": obs}

@@ -19,7 +19,7 @@ def _flops_per_sample(latent: int, count: int, size: int) -> float:
 
 
 def _ours(data, config, train_rows=None, test_rows=None):
-    from pwconvert.train import Splits, train_pwnet
+    from pwconvert.pipeline.train import Splits, train_pwnet
 
     splits = data.splits if train_rows is None else Splits(train_rows, np.zeros(0, np.int64), test_rows, "episode")
     return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, splits, config, data.actions)

@@ -67,10 +67,10 @@ def train(out: Path) -> float:
 
 
 def run() -> dict:
-    from pwconvert.starter import starter_manifest
-    from pwconvert.wrap import wrap
-
     import yaml
+
+    from pwconvert.manifest.starter import starter_manifest
+    from pwconvert.pipeline.wrap import wrap
 
     results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "training_steps": STEPS, "wraps": {}}
     with tempfile.TemporaryDirectory() as folder:

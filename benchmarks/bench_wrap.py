@@ -19,23 +19,25 @@ CASES = (("cartpole", "agent.pt"), ("lunarlander", "agent.zip"))
 _CHILD = """
 import json, sys, time
 started = time.perf_counter()
-from pwconvert.wrap import wrap
+from pwconvert.pipeline.wrap import wrap
 result = wrap(sys.argv[1], sys.argv[2], sys.argv[3])
 print(json.dumps({"stages": result.timings, "peak_rss_mb": result.peak_rss_mb, "wall_in_process": time.perf_counter() - started,
-                  "fidelity": result.fidelity, "evaluation": result.evaluation, "bundle": str(result.bundle)}))
+                  "metric": result.metric, "fidelity": result.fidelity, "evaluation": result.evaluation, "bundle": str(result.bundle)}))
 """
 
 
+def wrap_example(name: str, agent: str, out: Path) -> dict:
+    """`pwconvert wrap` of examples/NAME/AGENT in a fresh process: its stage times, peak memory, fidelity and evaluation."""
+    started = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(EXAMPLES / name / agent), str(EXAMPLES / name / "manifest.yaml"), str(out)],
+        capture_output=True, text=True, check=True,
+    )
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    report["wall_seconds"] = time.perf_counter() - started
+    report["peak_rss_mb_process"] = max(report["peak_rss_mb"].values())
+    return report
+
+
 def run(out: Path) -> dict:
-    results = {}
-    for name, agent in CASES:
-        started = time.perf_counter()
-        done = subprocess.run(
-            [sys.executable, "-c", _CHILD, str(EXAMPLES / name / agent), str(EXAMPLES / name / "manifest.yaml"), str(out)],
-            capture_output=True, text=True, check=True,
-        )
-        report = json.loads(done.stdout.strip().splitlines()[-1])
-        report["wall_seconds"] = time.perf_counter() - started
-        report["peak_rss_mb_process"] = max(report["peak_rss_mb"].values())
-        results[name] = report
-    return results
+    return {name: wrap_example(name, agent, out) for name, agent in CASES}

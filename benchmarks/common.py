@@ -84,11 +84,11 @@ class ExampleData:
 def example_data(name: str, agent: str, manifest_path: Path | None = None, agent_path: Path | None = None) -> ExampleData:
     """An example's data as `wrap` collects it (or another agent and manifest's, given their paths)."""
     from pwconvert.agents import load_black_box
-    from pwconvert.envs import make_env, spaces_of
     from pwconvert.manifest import load_manifest
-    from pwconvert.prototypes import select_prototypes
-    from pwconvert.rollout import run_episodes
-    from pwconvert.train import split_rows
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.envs import make_env, spaces_of
+    from pwconvert.pipeline.select import select_prototypes
+    from pwconvert.pipeline.train import split_rows
 
     manifest = load_manifest(manifest_path or EXAMPLES / name / "manifest.yaml")
     observation, space = spaces_of(make_env(manifest.env), manifest.env)

@@ -1,6 +1,6 @@
 """Rerun every benchmark and rewrite benchmarks/results.json and benchmarks/RESULTS.md.
 
-    python benchmarks/run.py            # about 5 minutes on 2 cores
+    python benchmarks/run.py            # about 10 minutes on 2 cores (RESULTS.md gives the last run's time)
 
 Every figure is measured in this run, each against its baseline measured in the same run.
 """

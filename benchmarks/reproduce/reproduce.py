@@ -34,7 +34,7 @@ PAPER = {
 
 
 def run(domain: str, runs: int, episodes: int) -> dict:
-    from pwconvert.comparison import compare, markdown_table
+    from pwconvert.baselines.compare import compare, markdown_table
 
     agent, _ = DOMAINS[domain]
     started = time.perf_counter()

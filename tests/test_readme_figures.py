@@ -1,0 +1,419 @@
+"""Every measured figure in README.md is the one its results file holds, printed the way README prints it.
+
+The mapping below (FIGURES) is the contract: each entry is a README passage with `{...}` placeholders in Python's
+format syntax, and the values that fill them, each read from a results file that a script in benchmarks/ writes
+(or from the committed file or code constant the passage describes). A figure drifts from its results file, or a
+cited file or key is missing, and test_readme_prints_the_figure fails naming the passage. Every percentage and
+every "Nx" ratio in README must lie inside a mapped passage or an ALLOWED one (settings, targets, paper quotes);
+test_every_percentage_and_ratio_is_accounted_for fails on one that is neither.
+
+No training and no environments: this reads files only. To refresh a figure, rerun the script that writes its
+file (each file's Markdown twin says how), then update README to what this test expects.
+
+    benchmarks/results.json      python benchmarks/run.py                      (RESULTS.md)
+    benchmarks/fidelity.json     python benchmarks/bench_fidelity.py           (FIDELITY.md)
+    benchmarks/unseen_dqn.json   python benchmarks/bench_unseen_dqn.py         (UNSEEN_DQN.md)
+    benchmarks/pixels.json       python benchmarks/bench_pixels.py out/        (PIXELS.md)
+    benchmarks/unfamiliar.json   python benchmarks/bench_unfamiliar.py         (UNFAMILIAR.md)
+    benchmarks/examples.json     python benchmarks/bench_examples.py NAME ...  (EXAMPLES.md)
+    benchmarks/reproduce/results/*.json   python benchmarks/reproduce/reproduce.py   (reproduce/TABLES.md)
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import json
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+RESULTS = "benchmarks/results.json"
+FIDELITY = "benchmarks/fidelity.json"
+UNSEEN_DQN = "benchmarks/unseen_dqn.json"
+PIXELS = "benchmarks/pixels.json"
+UNFAMILIAR = "benchmarks/unfamiliar.json"
+EXAMPLES = "benchmarks/examples.json"
+TABLES = "benchmarks/reproduce/results/{}.json"
+
+CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
+LUNAR_PPO = "cases/LunarLander-v3, PPO (SB3)"
+LUNAR_DQN = "cases/LunarLander-v3, DQN (SB3)"
+DUELING = "cases/CartPole-v1, dueling Q-net via agent.latent (TorchScript)"
+CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
+DQN_INIT = "wraps/init's manifest (1 prototype per action)"
+DQN_FOUR = "wraps/4 prototypes per action"
+
+
+def normalize(text: str) -> str:
+    """README wraps its lines anywhere: compare with every run of whitespace as one space."""
+    return " ".join(text.split())
+
+
+# ----------------------------------------------------------------------------------------------- where values come from
+
+
+@functools.cache
+def _json(file: str) -> object:
+    path = ROOT / file
+    assert path.is_file(), f"{file} is missing: README cites it"
+    return json.loads(path.read_text())
+
+
+class Value:
+    def get(self) -> object:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class J(Value):
+    """A value in a JSON results file. `path` is keys joined by '/'; in a list, an index or `key=value` picks an item."""
+
+    file: str
+    path: str
+
+    def get(self) -> object:
+        node = _json(self.file)
+        for key in self.path.split("/"):
+            if isinstance(node, list):
+                if "=" in key:
+                    field, wanted = key.split("=", 1)
+                    found = [item for item in node if str(item.get(field)) == wanted]
+                    assert len(found) == 1, f"{self.file}: {self.path}: {len(found)} items with {key}"
+                    node = found[0]
+                else:
+                    node = node[int(key)]
+            else:
+                assert isinstance(node, dict) and key in node, f"{self.file} has no {self.path!r} (no {key!r})"
+                node = node[key]
+        assert node is not None, f"{self.file}: {self.path} is null"
+        return node
+
+
+@dataclass(frozen=True)
+class Code(Value):
+    """A number in a committed source file: group 1 of `pattern` (a threshold or setting the README states)."""
+
+    file: str
+    pattern: str
+
+    def get(self) -> object:
+        text = (ROOT / self.file).read_text()
+        found = re.findall(self.pattern, text, re.MULTILINE)
+        assert len(found) == 1, f"{self.file}: {len(found)} matches for {self.pattern!r}"
+        return ast.literal_eval(found[0])
+
+
+def Const(file: str, name: str) -> Code:  # noqa: N802 - reads like the other sources
+    """A module-level constant, `NAME = literal`."""
+    return Code(file, rf"^{name}\s*=\s*([-+0-9.eE_]+)\s*(?:#.*)?$")
+
+
+@dataclass(frozen=True)
+class Size(Value):
+    """A committed file's size in `unit` (KB or MB, decimal), to two significant figures as README gives it."""
+
+    file: str
+    unit: str
+
+    def get(self) -> object:
+        size = (ROOT / self.file).stat().st_size / {"KB": 1e3, "MB": 1e6}[self.unit]
+        return float(f"{size:.2g}")
+
+
+@dataclass(frozen=True)
+class Calc(Value):
+    """A value computed from others (a ratio, a range's end, a sum)."""
+
+    fn: Callable[..., object]
+    args: tuple[Value, ...]
+
+    def get(self) -> object:
+        return self.fn(*(a.get() for a in self.args))
+
+
+def Ratio(a: Value, b: Value) -> Calc:  # noqa: N802
+    return Calc(lambda x, y: x / y, (a, b))
+
+
+def Min(*values: Value) -> Calc:  # noqa: N802
+    return Calc(lambda *x: min(x), values)
+
+
+def Max(*values: Value) -> Calc:  # noqa: N802
+    return Calc(lambda *x: max(x), values)
+
+
+def Minutes(seconds: Value) -> Calc:  # noqa: N802
+    return Calc(lambda s: s / 60, (seconds,))
+
+
+def Percent(value: Value) -> Calc:  # noqa: N802
+    """For figures README prints as bare percentages (`99.80 ± 0.06`)."""
+    return Calc(lambda v: 100 * v, (value,))
+
+
+def speedup(case: str) -> Calc:
+    """Training time of the authors' loop over pwconvert's default fit (bench_fidelity, same latents, one thread)."""
+    return Ratio(J(FIDELITY, f"{case}/authors_loop/seconds"), J(FIDELITY, f"{case}/pwconvert_first_fit/seconds"))
+
+
+def node_cost(env: str) -> Calc:
+    """Microseconds per graph node the wrapper adds at batch 1: the latency difference over the node difference."""
+    row, prof = f"inference/{env}/batch_1", f"inference/{env}/profile_batch_1"
+    return Calc(lambda b, bb, n, nb: (b - bb) / (n - nb), (J(RESULTS, f"{row}/bundle_onnx_chosen_us"), J(RESULTS, f"{row}/black_box_onnx_chosen_us"),
+                                                       J(RESULTS, f"{prof}/bundle/nodes_after_optimisation"), J(RESULTS, f"{prof}/black_box/nodes_after_optimisation")))
+
+
+def extra_nodes(env: str) -> Calc:
+    prof = f"inference/{env}/profile_batch_1"
+    return Calc(lambda n, nb: n - nb, (J(RESULTS, f"{prof}/bundle/nodes_after_optimisation"), J(RESULTS, f"{prof}/black_box/nodes_after_optimisation")))
+
+
+def pool_speedup(example: str) -> Calc:
+    """The bundle on one thread over the bundle on onnxruntime's pool, batch 1 (bench_pixels)."""
+    return Ratio(J(PIXELS, f"{example}/batch_1/one_thread/bundle_us"), J(PIXELS, f"{example}/batch_1/pool/bundle_us"))
+
+
+# ---------------------------------------------------------------------------------------------------------- the mapping
+
+
+@dataclass(frozen=True)
+class Figure:
+    template: str
+    """README's words around the figures, `{...}` where each figure goes, formatted as README prints it."""
+    values: tuple[Value, ...]
+
+    def rendered(self) -> str:
+        return normalize(self.template.format(*(v.get() for v in self.values)))
+
+    def pattern(self) -> re.Pattern[str]:
+        """The passage with any number in each placeholder: where README states these figures, whatever they are."""
+        parts = re.split(r"\{[^{}]*\}", normalize(self.template))
+        return re.compile(r"[-+]?[0-9][0-9.,e+-]*%?".join(re.escape(p) for p in parts))  # `{:.1%}` prints its own %
+
+
+def F(template: str, *values: Value) -> Figure:  # noqa: N802
+    return Figure(template, values)
+
+
+def table_row(label: str, domain: str, fidelity_formats: tuple[str, str, str, str]) -> Figure:
+    """A row of README's comparison table: the black box's reward, then reward and fidelity of each method in turn."""
+    file = TABLES.format(domain)
+    cells = " | ".join(f"{{:.1f}}, {fmt}" for fmt in fidelity_formats)
+    values: list[Value] = [J(file, "rows/method=black-box/reward/mean")]
+    for method in ("pwnet", "pwnet-star", "kmeans", "viper"):
+        values += [J(file, f"rows/method={method}/reward/mean"), J(file, f"rows/method={method}/fidelity/mean")]
+    return Figure(f"| {label} | {{:.1f}} | {cells} |", tuple(values))
+
+
+FIGURES: list[Figure] = [
+    # What `wrap` does: the CartPole example, end to end (benchmarks/run.py -> bench_wrap)
+    F("On the example ({} CPU cores, benchmarks/RESULTS.md): on-policy accuracy {:.2%}, held-out {:.2%}, reward {:.0f} of {:.0f}, about {:.0f} s wall time.",
+      J(RESULTS, "machine/cores"), J(RESULTS, "wrap/cartpole/evaluation/on_policy/value"), J(RESULTS, "wrap/cartpole/fidelity/test"),
+      J(RESULTS, "wrap/cartpole/evaluation/pwnet/mean"), J(RESULTS, "wrap/cartpole/evaluation/black_box/mean"), J(RESULTS, "wrap/cartpole/wall_seconds")),
+    # Settings the prose states, checked against the code that defines them
+    F("has not improved by {:.1%} for `patience: 15` epochs", Const("pwconvert/pipeline/train.py", "IMPROVEMENT")),
+    F("the black box values the bundle's action within {:.0%} of its best action's value", Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE")),
+    F("accuracy may fall {} below it, judged by the fresh accuracy's 99.9% upper confidence bound", Const("pwconvert/pipeline/validate.py", "ACCURACY_DROP")),
+    F("calibrated on the held-out episodes at its {:.1%} quantile so that at most {:.0%} of new in-distribution states are flagged.",
+      Const("pwconvert/pipeline/wrap.py", "FAMILIARITY_QUANTILE"), Const("pwconvert/pipeline/wrap.py", "FAMILIARITY_TARGET")),
+    # Unfamiliar states (bench_unfamiliar.py)
+    F("On the LunarLander example {:.1%} of {} new episodes' states are flagged; with wind and turbulence (`enable_wind: true, wind_power: {:.0f}, "
+      "turbulence_power: {}`, where the agent's reward falls from {:.0f} to {:.0f}), {:.1%}; with observation noise (sigma {}), {:.1%}. "
+      "On CartPole {:.1%} in distribution, {:.1%} with noise sigma {}",
+      J(UNFAMILIAR, "lunarlander/conditions/in distribution/unfamiliar_rate"), J(UNFAMILIAR, "lunarlander/episodes"),
+      J(UNFAMILIAR, "lunarlander/conditions/wind and turbulence/env_kwargs/wind_power"),
+      J(UNFAMILIAR, "lunarlander/conditions/wind and turbulence/env_kwargs/turbulence_power"),
+      J(UNFAMILIAR, "lunarlander/conditions/in distribution/black_box_reward/mean"),
+      J(UNFAMILIAR, "lunarlander/conditions/wind and turbulence/black_box_reward/mean"),
+      J(UNFAMILIAR, "lunarlander/conditions/wind and turbulence/unfamiliar_rate"),
+      J(UNFAMILIAR, "lunarlander/conditions/observation noise/noise_sigma"), J(UNFAMILIAR, "lunarlander/conditions/observation noise/unfamiliar_rate"),
+      J(UNFAMILIAR, "cartpole/conditions/in distribution/unfamiliar_rate"), J(UNFAMILIAR, "cartpole/conditions/observation noise/unfamiliar_rate"),
+      J(UNFAMILIAR, "cartpole/conditions/observation noise/noise_sigma")),
+    # The example agents: file sizes (the committed files), wrap results (results.json, examples.json, fidelity.json)
+    F("| `examples/cartpole/` | TorchScript actor ({:.0f} KB), PPO written here |", Size("examples/cartpole/agent.pt", "KB")),
+    F("30 seeded episodes) | on-policy accuracy {:.2%}, held-out {:.2%}, reward {:.0f} of {:.0f} ([benchmarks/RESULTS.md](benchmarks/RESULTS.md)) |",
+      J(RESULTS, "wrap/cartpole/evaluation/on_policy/value"), J(RESULTS, "wrap/cartpole/fidelity/test"),
+      J(RESULTS, "wrap/cartpole/evaluation/pwnet/mean"), J(RESULTS, "wrap/cartpole/evaluation/black_box/mean")),
+    F("stable-baselines3 SAC `MlpPolicy` zip ({:.0f} KB)", Size("examples/pendulum/agent.zip", "KB")),
+    F("| held-out MSE {:.2g}, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds; [benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)) |",
+      J(EXAMPLES, "pendulum/fidelity/test"), J(EXAMPLES, "pendulum/evaluation/pwnet/mean"), J(EXAMPLES, "pendulum/evaluation/black_box/mean"),
+      J(EXAMPLES, "pendulum/evaluation/episodes")),
+    F("stable-baselines3 PPO `MlpPolicy` zip ({:.0f} KB)", Size("examples/lunarlander/agent.zip", "KB")),
+    F("| on-policy accuracy {:.2%}, held-out {:.2%}, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds; [benchmarks/RESULTS.md](benchmarks/RESULTS.md)) |",
+      J(RESULTS, "wrap/lunarlander/evaluation/on_policy/value"), J(RESULTS, "wrap/lunarlander/fidelity/test"),
+      J(RESULTS, "wrap/lunarlander/evaluation/pwnet/mean"), J(RESULTS, "wrap/lunarlander/evaluation/black_box/mean"),
+      J(RESULTS, "wrap/lunarlander/evaluation/episodes")),
+    F("stable-baselines3 DQN `MlpPolicy` zip ({:.1f} MB; 256x256 Q-network)", Size("examples/lunarlander_dqn/agent.zip", "MB")),
+    F("| on-policy accuracy {:.1%}, {:.1%} within {:.0%} of the best Q-value, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds; "
+      "[benchmarks/FIDELITY.md](benchmarks/FIDELITY.md)) |",
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
+      J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"), J(FIDELITY, "episodes")),
+    F("TorchScript CNN on the raw 96x96 RGB frame ({:.1f} MB)", Size("examples/carracing/agent.pt", "MB")),
+    F("the CNN alone is the black box (saved only if it scores at least {:.0%} of the driver's reward)",
+      Code("examples/carracing/train_agent.py", r"np\.mean\(cnn_rewards\) < ([0-9.]+) \* np\.mean\(driver_rewards\)")),
+    F("TorchScript CNN on 4 stacked 84x84 grey frames ({:.1f} MB;", Size("examples/breakout/agent.pt", "MB")),
+    F("the CNN alone is the black box (saved only if it scores at least {} times random play)",
+      Code("examples/breakout/train_agent.py", r"np\.mean\(cnn_scores\) < ([0-9]+) \* max")),
+    F("| held-out accuracy {:.2%}, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds), {:.2%} agreement on the states the bundle "
+      "visits; {:.1f} min ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)) |",
+      J(EXAMPLES, "breakout/fidelity/test"), J(EXAMPLES, "breakout/evaluation/pwnet/mean"), J(EXAMPLES, "breakout/evaluation/black_box/mean"),
+      J(EXAMPLES, "breakout/evaluation/episodes"), J(EXAMPLES, "breakout/evaluation/on_policy/value"), Minutes(J(EXAMPLES, "breakout/wall_seconds"))),
+    F("Peak memory of the wrap ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)): {:.0f} MB for Breakout ({} games)",
+      J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
+    # Value-based agents (bench_fidelity.py, bench_unseen_dqn.py)
+    F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
+      "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({:.1%} -> {:.1%} -> {:.1%} -> {:.1%} "
+      "measured while driving) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f}. The PPO agents are decisive and need little "
+      "of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/reward/mean"),
+      J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"),
+      J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/near_tie"),
+      J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/reward/mean"),
+      *(J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/rounds/{i}/value") for i in range(4)),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
+      J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
+    F("agrees with it on {:.2%} of the states it visits, yet scores {:.1f} against the agent's {:.1f}: training accuracy is {:.2%}, so the wrapper "
+      "cannot fit this agent's decision boundary, and CartPole does not forgive the remaining errors. With three more prototypes per action the same "
+      "wrap reaches {:.2%} and {:.1f} (in {:.0f} s against {:.0f} s).",
+      J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/pwnet/mean"),
+      J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/black_box/mean"), J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/train"),
+      J(UNSEEN_DQN, f"{DQN_FOUR}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_FOUR}/evaluation/pwnet/mean"),
+      J(UNSEEN_DQN, f"{DQN_FOUR}/seconds"), J(UNSEEN_DQN, f"{DQN_INIT}/seconds")),
+    # The paper's baselines (reproduce.py)
+    F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
+      J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),
+      Minutes(Calc(lambda *s: sum(s), tuple(J(TABLES.format(d), "seconds") for d in ("cartpole", "lunarlander", "pendulum"))))),
+    table_row("CartPole-v1, accuracy", "cartpole", ("{:.2%}", "{:.2%}", "{:.1%}", "{:.1%}")),
+    table_row("LunarLander-v3, accuracy", "lunarlander", ("{:.2%}", "{:.1%}", "{:.1%}", "{:.1%}")),
+    table_row("Pendulum-v1, MSE", "pendulum", ("{:.2g}", "{:.2f}", "{:.2f}", "{:.2f}")),
+    F("on CartPole PW-Net and PW-Net\\* tie ({:.2f} ± {:.2f} and {:.2f} ± {:.2f})",
+      *(Percent(J(TABLES.format("cartpole"), f"rows/method={m}/fidelity/{k}")) for m in ("pwnet", "pwnet-star") for k in ("mean", "se"))),
+    # Performance (benchmarks/run.py, bench_fidelity.py, bench_pixels.py)
+    F("`python benchmarks/run.py` (about {:.1f} minutes here)", Minutes(J(RESULTS, "benchmark_seconds"))),
+    F("pwconvert's default fit takes {:.0f}x (CartPole, LunarLander PPO) to {:.0f}x less time at equal or better held-out accuracy ({:.2%} against "
+      "{:.2%} on LunarLander)",
+      speedup(CARTPOLE_PPO), Max(*(speedup(c) for c in (CARTPOLE_PPO, LUNAR_PPO, LUNAR_DQN, DUELING))),
+      J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out")),
+    F("pwconvert's default fit takes {:.0f}x (CartPole, LunarLander PPO)", speedup(LUNAR_PPO)),  # the same figure holds for both
+    F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
+      J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
+      J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
+    F("16 environments stepped together reach {:.0%} (CartPole) and {:.0%} (LunarLander) of the environment's own speed with random actions, "
+      "{:.1f}-{:.1f}x a naive one-environment torch loop.",
+      J(RESULTS, "collection/CartPole-v1/ratio_to_raw_16_envs"), J(RESULTS, "collection/LunarLander-v3/ratio_to_raw_16_envs"),
+      Min(J(RESULTS, "collection/CartPole-v1/ratio_to_naive_16_envs"), J(RESULTS, "collection/LunarLander-v3/ratio_to_naive_16_envs")),
+      Max(J(RESULTS, "collection/CartPole-v1/ratio_to_naive_16_envs"), J(RESULTS, "collection/LunarLander-v3/ratio_to_naive_16_envs"))),
+    F("at batch 1: {:.0f} us (CartPole) and {:.0f} us (LunarLander) per call, {:.1f}x and {:.1f}x the black box exported alone ({:.1f} and {:.1f} us, "
+      "of which {:.1f} us is onnxruntime's fixed cost per call): the wrapper adds {}-{} graph nodes at about {:.1f}-{:.1f} us each at this size",
+      J(RESULTS, "inference/CartPole-v1/batch_1/bundle_onnx_chosen_us"), J(RESULTS, "inference/LunarLander-v3/batch_1/bundle_onnx_chosen_us"),
+      J(RESULTS, "inference/CartPole-v1/batch_1/overhead_vs_black_box_onnx"), J(RESULTS, "inference/LunarLander-v3/batch_1/overhead_vs_black_box_onnx"),
+      J(RESULTS, "inference/CartPole-v1/batch_1/black_box_onnx_chosen_us"), J(RESULTS, "inference/LunarLander-v3/batch_1/black_box_onnx_chosen_us"),
+      J(RESULTS, "inference/fixed_cost_us"),
+      Min(extra_nodes("CartPole-v1"), extra_nodes("LunarLander-v3")), Max(extra_nodes("CartPole-v1"), extra_nodes("LunarLander-v3")),
+      Min(node_cost("CartPole-v1"), node_cost("LunarLander-v3")), Max(node_cost("CartPole-v1"), node_cost("LunarLander-v3"))),
+    F("the last run measured the bundle at {:.2f}x the black box on onnxruntime's pool ({:.0f} against {:.0f} us) but {:.2f}x in the column timed "
+      "under wrap's choice",
+      Ratio(J(RESULTS, f"{CNN}/batch_1/bundle_onnx_ort_default_threads_us"), J(RESULTS, f"{CNN}/batch_1/black_box_onnx_ort_default_threads_us")),
+      J(RESULTS, f"{CNN}/batch_1/bundle_onnx_ort_default_threads_us"), J(RESULTS, f"{CNN}/batch_1/black_box_onnx_ort_default_threads_us"),
+      J(RESULTS, f"{CNN}/batch_1/overhead_vs_black_box_onnx")),
+    F("the bundle takes {:.2f}x the CNN alone at batch 1 on the pool wrap chose (CarRacing, {:.0f} against {:.0f} us) and {:.2f}x (Breakout, {:.0f} "
+      "against {:.0f} us); {:.2f}x and {:.2f}x on one thread; {:.1f}-{:.1f}x at batch 1024.",
+      J(PIXELS, "carracing/batch_1/chosen/ratio"), J(PIXELS, "carracing/batch_1/chosen/bundle_us"), J(PIXELS, "carracing/batch_1/chosen/black_box_us"),
+      J(PIXELS, "breakout/batch_1/chosen/ratio"), J(PIXELS, "breakout/batch_1/chosen/bundle_us"), J(PIXELS, "breakout/batch_1/chosen/black_box_us"),
+      J(PIXELS, "carracing/batch_1/one_thread/ratio"), J(PIXELS, "breakout/batch_1/one_thread/ratio"),
+      Min(*(J(PIXELS, f"{e}/batch_1024/{t}/ratio") for e in ("carracing", "breakout") for t in ("chosen", "one_thread", "pool"))),
+      Max(*(J(PIXELS, f"{e}/batch_1024/{t}/ratio") for e in ("carracing", "breakout") for t in ("chosen", "one_thread", "pool")))),
+    F("adjacent blocks' ratios scatter widely on the pool (quartiles {:.2f}-{:.2f} and {:.2f}-{:.2f}), far less on one thread ({:.2f}-{:.2f} and "
+      "{:.2f}-{:.2f}).",
+      *(J(PIXELS, f"{e}/batch_1/{t}/ratio_quartiles/{i}") for t in ("chosen", "one_thread") for e in ("carracing", "breakout") for i in (0, 1))),
+    F("on one thread, heads of the paper's usual size 50 take {:.2f}x and {:.2f}x, of size 32 {:.2f}x and {:.2f}x, hence 32 in the pixel manifests.",
+      J(PIXELS, "carracing/sweep_batch_1/50/ratio"), J(PIXELS, "breakout/sweep_batch_1/50/ratio"),
+      J(PIXELS, "carracing/sweep_batch_1/32/ratio"), J(PIXELS, "breakout/sweep_batch_1/32/ratio")),
+    F("the pool for a graph that takes over {:.0f} us on one thread and runs at least {:.1f}x faster on the pool (the CNNs, {:.1f}-{:.1f}x in PIXELS.md), "
+      "one thread otherwise (the MLPs, {:.0f}-{:.0f} us, which the pool slows)",
+      Const("pwconvert/runtime/sessions.py", "POOL_FLOOR_US"), Const("pwconvert/runtime/sessions.py", "POOL_MARGIN"),
+      Min(pool_speedup("carracing"), pool_speedup("breakout")), Max(pool_speedup("carracing"), pool_speedup("breakout")),
+      J(RESULTS, "inference/CartPole-v1/batch_1/bundle_onnx_one_thread_us"), J(RESULTS, "inference/LunarLander-v3/batch_1/bundle_onnx_one_thread_us")),
+    F("`pwconvert wrap` takes {:.1f} s (CartPole) and {:.1f} s (LunarLander) with a peak of {:.0f} and {:.0f} MB; DAgger takes {:.1f} and {:.1f} s of that",
+      J(RESULTS, "wrap/cartpole/wall_seconds"), J(RESULTS, "wrap/lunarlander/wall_seconds"),
+      J(RESULTS, "wrap/cartpole/peak_rss_mb_process"), J(RESULTS, "wrap/lunarlander/peak_rss_mb_process"),
+      J(RESULTS, "wrap/cartpole/stages/dagger"), J(RESULTS, "wrap/lunarlander/stages/dagger")),
+]
+
+# Percentages and ratios in README that are not measurements, each with why. A passage here must appear verbatim.
+ALLOWED: dict[str, str] = {
+    # the paper's own figures, quoted beside ours (reproduce.py's PAPER table holds them)
+    "The paper reports 200/200 with 98.69% accuracy on CartPole and 216.94 against 212.94 with 97.63% on Lunar Lander.": "paper quote",
+    "| 200 of 200, 98.69% |": "paper quote (comparison table)",
+    "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
+    # a goal the project set itself, not a measurement
+    "short of the 30x we aimed for": "target",
+}
+
+MEASURE = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:%|x(?!\w))")
+"""A percentage or an `Nx` ratio (not `96x96`, `1024x1024`)."""
+
+
+@pytest.fixture(scope="module")
+def readme() -> str:
+    return normalize(README.read_text())
+
+
+@pytest.mark.parametrize("figure", FIGURES, ids=lambda f: normalize(f.template)[:60])
+def test_readme_prints_the_figure(figure: Figure, readme: str) -> None:
+    expected = figure.rendered()
+    if expected in readme:
+        return
+    found = figure.pattern().search(readme)
+    where = f"README says:\n  {found.group(0)}" if found else "README has no passage of this shape (reworded? update FIGURES)"
+    pytest.fail(f"README should say, from its results file:\n  {expected}\n{where}")
+
+
+def test_every_percentage_and_ratio_is_accounted_for(readme: str) -> None:
+    spans = [m.span() for f in FIGURES for m in f.pattern().finditer(readme)]
+    for passage in ALLOWED:
+        start = readme.find(normalize(passage))
+        assert start >= 0, f"ALLOWED passage no longer in README: {passage!r}"
+        spans += [(m.start(), m.end()) for m in re.finditer(re.escape(normalize(passage)), readme)]
+    stray = [
+        readme[max(0, m.start() - 60): m.end() + 20]
+        for m in MEASURE.finditer(readme)
+        if not any(a <= m.start() and m.end() <= b for a, b in spans)
+    ]
+    assert not stray, "figures in README with no results file behind them (map them in FIGURES, or ALLOWED if not a measurement):\n" + "\n".join(
+        f"  ...{s}..." for s in stray)
+
+
+def test_every_cited_results_file_is_written_by_a_script() -> None:
+    """Each results file the mapping reads names the script that rewrites it, in the file or its Markdown twin."""
+    files = {v.file for f in FIGURES for v in _leaves(f.values) if isinstance(v, J)}
+    for file in sorted(files):
+        path = ROOT / file
+        assert path.is_file(), f"{file} is missing"
+        twin = {"benchmarks/results.json": "benchmarks/RESULTS.md", "benchmarks/fidelity.json": "benchmarks/FIDELITY.md",
+                "benchmarks/unseen_dqn.json": "benchmarks/UNSEEN_DQN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
+                "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md"}.get(file)
+        if twin is None:  # reproduce/results/*.json: reproduce.py writes them and TABLES.md
+            assert file.startswith("benchmarks/reproduce/results/") and (ROOT / "benchmarks/reproduce/reproduce.py").is_file()
+            continue
+        script = re.search(r"python (benchmarks/\S+\.py)", (ROOT / twin).read_text())
+        assert script and (ROOT / script.group(1)).is_file(), f"{twin} does not name an existing script that rewrites {file}"
+
+
+def _leaves(values: tuple[Value, ...]):
+    for v in values:
+        if isinstance(v, Calc):
+            yield from _leaves(v.args)
+        else:
+            yield v
