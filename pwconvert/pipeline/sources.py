@@ -2,8 +2,9 @@
 
 A data source yields whole episodes (or a step budget) of observations with the policy's actions and extras (the
 black box's latents and outputs), episode k seeded `seed + k`, large observations kept on disk (see
-pipeline.collect). Collection, DAgger and `compare` ask `data_source(manifest)` for one; a new backend (parallel
-processes, Ray actors, a stored dataset) is a class with `collect` and an entry in SOURCES.
+pipeline.collect). The training data of `wrap` and `compare` comes from `data_source(manifest)`; a new backend (parallel
+processes, Ray actors, a stored dataset) is a class with `collect` and an entry in SOURCES (the names are the
+manifest's `data.backend` values to come: `local`, `ray`).
 """
 
 from __future__ import annotations
@@ -35,11 +36,11 @@ class LiveEnv:
 
 
 SOURCES: dict[str, Callable[[Manifest], DataSource]] = {
-    "env": lambda manifest: LiveEnv(manifest.env, manifest.data.num_envs),
+    "local": lambda manifest: LiveEnv(manifest.env, manifest.data.num_envs),
 }
 
 
-def data_source(manifest: Manifest, backend: str = "env") -> DataSource:
+def data_source(manifest: Manifest, backend: str = "local") -> DataSource:
     return SOURCES[backend](manifest)
 
 
