@@ -24,10 +24,11 @@ class AgentError(PWConvertError):
 class NoLinearHead(AgentError):
     """The agent's output is not one final linear layer, and no agent.latent says where to split it."""
 
-    def __init__(self, message: str, suggestion: str | None) -> None:
+    def __init__(self, message: str, suggestion: str | dict[str, int] | None) -> None:
         super().__init__(message)
         self.suggestion = suggestion
-        """The module whose output every path to the agent's output passes through, nearest the output, if any."""
+        """The module whose output every path to the agent's output passes through, nearest the output, if any
+        (or `{"output": M}`: element M of a tuple output)."""
 
 
 class EnvironmentSpecError(PWConvertError):

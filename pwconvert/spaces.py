@@ -1,7 +1,8 @@
 """Observation and action spaces as plain data, shared by the converter, the bundle and the runtime.
 
 Imports numpy only: the runtime reads these from `bundle.json` without gymnasium or torch.
-JSON has no infinity, so an unbounded side of a Box is written as null.
+JSON has no infinity, so an unbounded side of a Box is written as null. Observation bounds that are all equal
+(pixels: 0 and 255) are written as one value instead of one per element; readers take either form.
 """
 
 from __future__ import annotations
@@ -16,7 +17,18 @@ def _bounds_to_json(values: np.ndarray) -> list[Any]:
     return [None if not np.isfinite(v) else float(v) for v in np.asarray(values, dtype=np.float64).ravel()]
 
 
-def _bounds_from_json(values: list[Any], fill: float, shape: tuple[int, ...]) -> np.ndarray:
+def _compact_bounds_to_json(values: np.ndarray) -> Any:
+    """One value when every element is the same (null when all are unbounded), else the list."""
+    flat = np.asarray(values, dtype=np.float64).ravel()
+    if flat.size and np.all(flat == flat[0]):
+        return None if not np.isfinite(flat[0]) else float(flat[0])
+    return _bounds_to_json(flat)
+
+
+def _bounds_from_json(values: list[Any] | float | None, fill: float, shape: tuple[int, ...]) -> np.ndarray:
+    """A list of per-element bounds (older bundles write every one), or one value for them all; null: unbounded."""
+    if values is None or isinstance(values, int | float):
+        return np.full(shape, fill if values is None else values, dtype=np.float32)
     return np.array([fill if v is None else v for v in values], dtype=np.float32).reshape(shape)
 
 
@@ -38,7 +50,7 @@ class ObservationSpace:
         return len(self.shape) == 3 and tuple(shape) == (self.shape[1], self.shape[2], self.shape[0]) and tuple(shape) != self.shape
 
     def to_json(self) -> dict[str, Any]:
-        return {"type": "box", "shape": list(self.shape), "dtype": self.dtype, "low": _bounds_to_json(self.low), "high": _bounds_to_json(self.high)}
+        return {"type": "box", "shape": list(self.shape), "dtype": self.dtype, "low": _compact_bounds_to_json(self.low), "high": _compact_bounds_to_json(self.high)}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ObservationSpace:

@@ -159,9 +159,11 @@ def test_tuple_output_is_rejected(tmp_path: Path) -> None:
         load_black_box(path, AgentSpec(), OBS4, trust=True)
 
 
-def test_named_head_must_be_the_final_layer(torchscript_agent: Path) -> None:
-    with pytest.raises(AgentError, match=r"agent.head is 'body.2', which is a linear layer but not the final one.*Set agent.head to 'head'"):
-        load_black_box(torchscript_agent, AgentSpec(head="body.2"), OBS4)
+def test_a_named_head_that_is_not_the_final_layer_is_taken(torchscript_agent: Path) -> None:
+    """z = the named layer's input; what the agent computes after it is imitated (as with agent.latent)."""
+    bb = load_black_box(torchscript_agent, AgentSpec(head="body.2"), OBS4)
+    assert bb.head is None and bb.split.latent == "input of 'body.2'" and bb.latent_size == 32
+    assert bb.verify_split(STATES, "test states") < 1e-5
     with pytest.raises(AgentError, match=r"'pi', which is not a linear layer of this agent"):
         load_black_box(torchscript_agent, AgentSpec(head="pi"), OBS4)
 

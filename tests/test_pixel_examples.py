@@ -37,7 +37,15 @@ def shortened(name: str, folder: Path, steps: int) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("name", "steps", "shape"), [("carracing", 400, (96, 96, 3)), ("breakout", 800, (4, 84, 84))])
+@pytest.mark.parametrize(
+    ("name", "steps", "shape"),
+    [
+        # two minutes of rendering; out of the default run: `python benchmarks/bench_examples.py carracing` wraps and
+        # validates the example in full, and `python -m pytest -m slow` runs this
+        pytest.param("carracing", 400, (96, 96, 3), marks=pytest.mark.slow),
+        ("breakout", 800, (4, 84, 84)),
+    ],
+)
 def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape: tuple[int, ...], tmp_path: Path) -> None:
     result = wrap(EXAMPLES / name / "agent.pt", shortened(name, tmp_path, steps), tmp_path / "out")
     meta = json.loads((result.bundle / "bundle.json").read_text())

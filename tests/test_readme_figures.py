@@ -213,6 +213,9 @@ def table_row(label: str, domain: str, fidelity_formats: tuple[str, str, str, st
     return Figure(f"| {label} | {{:.1f}} | {cells} |", tuple(values))
 
 
+FAMILIARITY_TARGET = Code("pwconvert/manifest/__init__.py", r"^    familiarity_target: float = ([0-9.]+)$")
+"""evaluation.familiarity_target's default."""
+
 FIGURES: list[Figure] = [
     # What `wrap` does: the CartPole example, end to end (benchmarks/run.py -> bench_wrap)
     F("On the example ({} CPU cores, benchmarks/RESULTS.md): on-policy accuracy {:.2%}, held-out {:.2%}, reward {:.0f} of {:.0f}, about {:.0f} s wall time.",
@@ -222,8 +225,8 @@ FIGURES: list[Figure] = [
     F("has not improved by {:.1%} for `patience: 15` epochs", Const("pwconvert/pipeline/train.py", "IMPROVEMENT")),
     F("the black box values the bundle's action within {:.0%} of its best action's value", Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE")),
     F("accuracy may fall {} below it, judged by the fresh accuracy's 99.9% upper confidence bound", Const("pwconvert/pipeline/validate.py", "ACCURACY_DROP")),
-    F("calibrated on the held-out episodes at its {:.1%} quantile so that at most {:.0%} of new in-distribution states are flagged.",
-      Const("pwconvert/pipeline/wrap.py", "FAMILIARITY_QUANTILE"), Const("pwconvert/pipeline/wrap.py", "FAMILIARITY_TARGET")),
+    F("calibrated on the held-out episodes at its {:.1%} quantile so that at most {:.0%} of new in-distribution states are flagged",
+      Calc(lambda share, target: share * target, (Const("pwconvert/pipeline/wrap.py", "CALIBRATION_SHARE"), FAMILIARITY_TARGET)), FAMILIARITY_TARGET),
     # Unfamiliar states (bench_unfamiliar.py)
     F("On the LunarLander example {:.1%} of {} new episodes' states are flagged; with wind and turbulence (`enable_wind: true, wind_power: {:.0f}, "
       "turbulence_power: {}`, where the agent's reward falls from {:.0f} to {:.0f}), {:.1%}; with observation noise (sigma {}), {:.1%}. "
@@ -359,6 +362,8 @@ ALLOWED: dict[str, str] = {
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
     "short of the 30x we aimed for": "target",
+    # settings, not measurements
+    "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
 }
 
 MEASURE = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:%|x(?!\w))")

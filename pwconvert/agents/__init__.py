@@ -12,7 +12,9 @@ from pwconvert.agents.blackbox import BlackBox, check_observation, check_spaces
 from pwconvert.agents.formats import BY_NAME, FORMATS, LoadRequest, Probe
 from pwconvert.agents.onnx_graph import LinearLayer
 from pwconvert.errors import AgentError, NoLinearHead
-from pwconvert.manifest import AgentSpec
+from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.manifest.preprocess import Plan
+from pwconvert.manifest.preprocess import plan as _plan
 from pwconvert.spaces import ObservationSpace
 
 __all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box", "load_or_suggest"]
@@ -96,16 +98,30 @@ def load_black_box(
     observation: ObservationSpace | None,
     trust: bool = False,
     vecnormalize: str | Path | None = None,
+    env: EnvSpec | None = None,
 ) -> BlackBox:
     """Load `path` as the manifest says and split it into encoder and head (not yet checked on real states).
 
     `observation` is the environment's space; without it the input shape comes from the checkpoint.
     `vecnormalize` (SB3 only) is a VecNormalize.save() file whose statistics join the graph.
+    `env`'s declared preprocessing (env.preprocess, env.stack order), if any, is composed in front of the agent's
+    graph: the agent is loaded for the preprocessed view, and the black box takes `observation` as the env gives it.
     """
-    black_box = _load(path, spec, observation, trust, vecnormalize)
+    plan = preprocessing_plan(env, observation) if env is not None and observation is not None else None
+    if plan is not None:
+        from pwconvert.agents.preprocess import with_preprocessing
+
+        black_box = with_preprocessing(_load(path, spec, plan.view, trust, vecnormalize), plan)
+    else:
+        black_box = _load(path, spec, observation, trust, vecnormalize)
     known = black_box.details.get("algorithm") in VALUE_BASED
     black_box.q_values = spec.q_values if spec.q_values is not None else known
     return black_box
+
+
+def preprocessing_plan(env: EnvSpec, observation: ObservationSpace) -> Plan | None:
+    """env.preprocess and env.stack checked against the environment's observations (None: none declared)."""
+    return _plan(env.preprocess, env.stack, observation)
 
 
 VALUE_BASED = ("DQN", "QR-DQN")
@@ -117,17 +133,26 @@ def _load(path: str | Path, spec: AgentSpec, observation: ObservationSpace | Non
     found = detect_format(path)
     if spec.format != "auto" and spec.format != found:
         raise AgentError(f"{path}: agent.format is '{spec.format}' but the file's content is a {found} checkpoint. Set agent.format to '{found}' or 'auto'.")
+    if spec.batchnorm == "per_state" and found != "torch":
+        raise AgentError(
+            f"{path}: agent.batchnorm: per_state needs the agent as a Python torch module (a state dict with agent.factory, "
+            f"or a pickled module), whose BatchNorm layers pwconvert replaces for export; this is a {found} checkpoint. "
+            "Save the module's state_dict and name its factory, or use agent.batchnorm: running."
+        )
     if vecnormalize is not None and found != "sb3":
         raise AgentError(f"--vecnormalize applies to stable-baselines3 zips; {path} is a {found} checkpoint. Fold the normalisation into the agent instead.")
     return BY_NAME[found].load(LoadRequest(path, found, spec, observation, trust, Path(vecnormalize) if vecnormalize is not None else None))
 
 
-def load_or_suggest(path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False) -> tuple[BlackBox, str | None]:
+def load_or_suggest(
+    path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False, env: EnvSpec | None = None
+) -> tuple[BlackBox, str | None]:
     """For `inspect` and `init`: the black box as `spec` says, or, when it has no final linear layer and names
-    neither agent.head nor agent.latent, split at the suggested latent (returned, for the user to confirm)."""
+    neither agent.head nor agent.latent, split at the suggested latent (returned, for the user to confirm); `env`'s
+    declared preprocessing, if any, is composed in front (as in load_black_box)."""
     try:
-        return load_black_box(path, spec, observation, trust), None
+        return load_black_box(path, spec, observation, trust, env=env), None
     except NoLinearHead as exc:
-        if exc.suggestion is None or spec.head is not None or spec.latent is not None:
+        if exc.suggestion is None or spec.head is not None or spec.latent is not None:  # latent: a layer or {output: N}
             raise
-        return load_black_box(path, replace(spec, latent=exc.suggestion), observation, trust), exc.suggestion
+        return load_black_box(path, replace(spec, latent=exc.suggestion), observation, trust, env=env), exc.suggestion

@@ -79,6 +79,13 @@ class BlackBox:
     """Format-specific facts for `inspect` (algorithm, policy, preprocessing)."""
     q_values: bool = False
     """Whether the agent's outputs are action values (DQN family): fidelity is then also measured up to near-ties."""
+    other_batchnorm: Callable[[np.ndarray], np.ndarray] | None = None
+    """The agent's output with its BatchNorm layers in the other mode (per state when the black box uses running
+    statistics, and the reverse), where both are possible: how often the two agree is worth knowing."""
+    factory: dict | None = None
+    """For a state dict: the factory that built the module (name, kwargs, source file, its directory and sha256)."""
+    batchnorm_check: dict | None = None
+    """Set by wrap: how often running and per-state BatchNorm statistics give the same action on collected states."""
     _session: object = field(default=None, repr=False)
     _sizes: tuple[int, int] | None = field(default=None, repr=False)
 
@@ -153,6 +160,18 @@ class BlackBox:
     def candidates_text(self) -> str:
         return candidates_text(self.split.layers, self.split.candidates)
 
+    def batchnorm_agreement(self, obs: np.ndarray, actions: ActionMap) -> float | None:
+        """Share of `obs` on which the agent acts the same with running and with per-state BatchNorm statistics
+        (None: the agent has no BatchNorm layer that can be per state)."""
+        if self.other_batchnorm is None or len(obs) == 0:
+            return None
+        mine = actions.black_box_actions(self.outputs(obs))
+        theirs = actions.black_box_actions(np.asarray(self.other_batchnorm(obs), np.float32))
+        if actions.space.discrete:
+            return float(np.mean(mine == theirs))
+        scale = np.maximum(np.abs(mine), np.abs(theirs)).max() or 1.0
+        return float(np.mean(np.all(np.abs(mine - theirs) <= 1e-2 * scale, axis=1)))
+
 
 def layer_list(layers: list[LinearLayer]) -> str:
     """`'body.0' (4 -> 64), 'head' (64 -> 2)`, for messages."""
@@ -167,18 +186,53 @@ def candidate_list(candidates: list[LatentCandidate]) -> str:
 def candidates_text(layers: list[LinearLayer], candidates: list[LatentCandidate]) -> str:
     return (
         f"Linear layers found: {layer_list(layers)}. Layers whose output can be the latent: {candidate_list(candidates)}. "
-        "Name the final linear layer as agent.head, or name the layer whose output is the latent as agent.latent "
-        "(pwconvert then imitates the agent's action whatever it computes after that layer)."
+        "Name the final linear layer as agent.head (a linear layer before it makes z its input), or name the layer whose "
+        "output is the latent as agent.latent (pwconvert then imitates the agent's action whatever it computes after that layer)."
     )
 
 
-def split_agent(model: onnx.ModelProto, head_name: str | None, latent_name: str | None, path: Path) -> Split:
-    """Cut the agent's graph at agent.latent, or at its final linear layer (checked against agent.head)."""
+def _select_output(model: onnx.ModelProto, output: int | None, latent_output: int | None, path: Path) -> tuple[onnx.ModelProto, str | None]:
+    """The graph with only the action output (graph output `output`) left, and the tensor of output `latent_output`."""
+    names = [o.name for o in model.graph.output]
+    for key, index in (("agent.output", output), ("agent.latent's output", latent_output)):
+        if index is not None and not 0 <= index < len(names):
+            raise AgentError(f"{path}: {key} is {index}, but the agent has {len(names)} output{'s' if len(names) > 1 else ''} ({', '.join(names)}). Use an index in 0..{len(names) - 1}.")
+    chosen = output or 0
+    if latent_output is not None and latent_output == chosen:
+        raise AgentError(f"{path}: agent.latent {{output: {latent_output}}} is the output the action comes from (agent.output {chosen}); the latent must be another element of the forward's output.")
+    latent = names[latent_output] if latent_output is not None else None
+    if len(names) == 1:
+        return model, latent
+    trimmed = onnx.ModelProto()
+    trimmed.CopyFrom(model)
+    kept = [o for o in trimmed.graph.output if o.name == names[chosen]][:1]
+    del trimmed.graph.output[:]
+    trimmed.graph.output.extend(kept)
+    return trimmed, latent
+
+
+def split_agent(
+    model: onnx.ModelProto, head_name: str | None, latent: str | dict[str, int] | None, path: Path, output: int | None = None
+) -> Split:
+    """Cut the agent's graph at agent.latent, at agent.head's input, or at its final linear layer.
+
+    `output` selects the graph output the action comes from (a tuple-returning forward exports as several);
+    `latent` is a layer (tensor) name or `{output: N}`, graph output N. A named head that is not the final linear
+    layer is taken as it is: z is its input, and the rest of the agent is imitated as with agent.latent.
+    """
+    latent_output = int(latent["output"]) if isinstance(latent, dict) else None
+    latent_name = latent if isinstance(latent, str) else None
+    others = [(k, o.name) for k, o in enumerate(model.graph.output) if k != (output or 0)]
+    model, output_tensor = _select_output(model, output, latent_output, path)
     layers = linear_layers(model)
     candidates = latent_candidates(model)
+    if latent is not None and head_name is not None:
+        shown = latent_name if latent_name is not None else f"{{output: {latent_output}}}"
+        raise AgentError(f"{path}: the manifest gives both agent.head ('{head_name}') and agent.latent ('{shown}'); give one: agent.latent for any agent, agent.head for one whose output is a final linear layer.")
+    if output_tensor is not None:
+        described = f"output {latent_output} of the agent's forward"
+        return Split(extract_encoder(model, output_tensor), expose_latent(model, output_tensor, HEAD_OUTPUT), described, None, layers, candidates)
     if latent_name is not None:
-        if head_name is not None:
-            raise AgentError(f"{path}: the manifest gives both agent.head ('{head_name}') and agent.latent ('{latent_name}'); give one: agent.latent for any agent, agent.head for one whose output is a final linear layer.")
         tensor = find_latent(model, latent_name, candidates)
         if tensor is None:
             raise AgentError(f"{path}: agent.latent is '{latent_name}', which is not a layer of this agent. Layers whose output can be the latent: {candidate_list(candidates)}. Set agent.latent to one of them.")
@@ -186,22 +240,28 @@ def split_agent(model: onnx.ModelProto, head_name: str | None, latent_name: str 
             raise AgentError(f"{path}: agent.latent '{latent_name}' is the agent's output itself; name a layer before it, whose output the agent turns into its action. Candidates: {candidate_list(candidates)}.")
         return Split(extract_encoder(model, tensor), expose_latent(model, tensor, HEAD_OUTPUT), latent_name, None, layers, candidates)
     head = final_linear(model, layers)
+    named = next((layer for layer in layers if layer.name == head_name), None) if head_name is not None else None
+    if head_name is not None and named is None:
+        raise AgentError(
+            f"{path}: agent.head is '{head_name}', which is not a linear layer of this agent. Linear layers found: "
+            f"{layer_list(layers)}. Set agent.head to one of them or leave it null, or name the layer whose output is the latent as agent.latent."
+        )
+    if named is not None and (head is None or named.name != head.name):
+        return Split(extract_encoder(model, named.input), expose_latent(model, named.input, HEAD_OUTPUT), f"input of '{named.name}'", None, layers, candidates)
     if head is None:
         op, node = producer_of(model, model.graph.output[0].name)
-        suggestion = suggest_latent(model, candidates, layers)
-        hint = f" The layer every path to the output passes through is '{suggestion.name}': try agent.latent: {suggestion.name}." if suggestion else ""
+        elements = [LatentCandidate(f"{{output: {k}}}", name, ()) for k, name in others]  # a tuple output's other elements
+        suggestion = suggest_latent(model, [*candidates, *elements], layers)
+        if suggestion is not None and suggestion in elements:
+            hint = f" Element {suggestion.name[9:-1]} of the forward's output is what every path to the action passes through: try agent.latent: {suggestion.name}."
+            suggested: str | dict[str, int] | None = {"output": int(suggestion.name[9:-1])}
+        else:
+            hint = f" The layer every path to the output passes through is '{suggestion.name}': try agent.latent: {suggestion.name}." if suggestion else ""
+            suggested = suggestion.name if suggestion else None
         raise NoLinearHead(
             f"{path}: the agent's output is produced by a {op} operation ('{node}'), not by a linear layer, so it "
             f"cannot be split as W f_enc(s) + b on its own. {candidates_text(layers, candidates)}{hint}",
-            suggestion.name if suggestion else None,
-        )
-    if head_name is not None and head_name != head.name:
-        known = {layer.name for layer in layers}
-        what = "is a linear layer but not the final one" if head_name in known else "is not a linear layer of this agent"
-        raise AgentError(
-            f"{path}: agent.head is '{head_name}', which {what}; the agent's output comes from '{head.name}' "
-            f"({head.shape}). Linear layers found: {layer_list(layers)}. Set agent.head to '{head.name}' or leave it null, "
-            "or name the layer whose output is the latent as agent.latent."
+            suggested,
         )
     encoder = extract_encoder(model, head.input)
     return Split(encoder, _with_head(encoder, head), f"input of '{head.name}'", head, layers, candidates)

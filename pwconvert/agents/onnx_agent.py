@@ -60,7 +60,10 @@ def load_onnx(request: LoadRequest) -> BlackBox:
         session = make_session(model.SerializeToString())
     except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail/InvalidGraph
         raise AgentError(f"{path}: onnxruntime cannot load the graph ({exc}).") from exc
-    output = model.graph.output[0].name
+    outputs = [o.name for o in model.graph.output]
+    if spec.output is not None and not 0 <= spec.output < len(outputs):
+        raise AgentError(f"{path}: agent.output is {spec.output}, but the graph has {len(outputs)} output{'s' if len(outputs) > 1 else ''} ({', '.join(outputs)}). Use an index in 0..{len(outputs) - 1}.")
+    output = outputs[spec.output or 0]
 
     def reference(obs: np.ndarray) -> np.ndarray:
         try:
@@ -69,5 +72,5 @@ def load_onnx(request: LoadRequest) -> BlackBox:
             raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from exc
 
     reference(np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32))
-    split = split_agent(model, spec.head, spec.latent, path)
+    split = split_agent(model, spec.head, spec.latent, path, spec.output)
     return BlackBox("onnx", path, sha256_file(path), split, reference, details={"opset": str(OPSET)})

@@ -7,10 +7,9 @@ unpickled, so it is loaded only with `trust=True` (the CLI's --trust-checkpoint)
 
 from __future__ import annotations
 
-import importlib
 import io
+import json
 import pickle
-import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from pwconvert.agents.batchnorm import batchnorm_layers, per_state_module, per_state_problem, train_mode_twin
 from pwconvert.agents.blackbox import BlackBox, split_agent
+from pwconvert.agents.factory import build_with_factory, last_line
 from pwconvert.agents.formats import LoadRequest
 from pwconvert.agents.torch_onnx import export_module
 from pwconvert.errors import AgentError
@@ -27,12 +28,6 @@ from pwconvert.manifest import AgentSpec
 from pwconvert.runtime.integrity import sha256_file
 
 _STATE_DICT_KEYS = ("state_dict", "model_state_dict", "model", "policy")
-
-
-def last_line(exc: BaseException) -> str:
-    """The informative line of an exception; TorchScript errors carry a long serialized traceback first."""
-    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
-    return lines[-1] if lines else type(exc).__name__
 
 
 def load_torchscript(path: Path) -> torch.nn.Module:
@@ -55,8 +50,11 @@ def load_weights(source: Path | bytes, where: str) -> Any:
         raise AgentError(f"{where}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from exc
 
 
-def load_torch_module(path: Path, spec: AgentSpec, trust: bool) -> torch.nn.Module:
-    """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`)."""
+def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: dict[str, Any] | None = None) -> torch.nn.Module:
+    """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`).
+
+    `factory_record`, when given, receives what identifies the factory (name, kwargs, source file, its sha256).
+    """
     try:
         obj = load_weights(path, str(path))
     except pickle.UnpicklingError as exc:
@@ -87,7 +85,7 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool) -> torch.nn.Modu
             "pwconvert cannot know the network it belongs to. Name the function that builds the module in the "
             "manifest as agent.factory: 'package.module:function', or save the whole module as TorchScript."
         )
-    module = build_with_factory(spec)
+    module = build_with_factory(spec, factory_record)
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as exc:
@@ -110,31 +108,6 @@ def _state_dict_of(obj: Any) -> dict[str, torch.Tensor] | None:
     return None
 
 
-def build_with_factory(spec: AgentSpec) -> torch.nn.Module:
-    """Call `package.module:function` (searched first beside the manifest) to build the agent's module."""
-    module_name, _, attribute = (spec.factory or "").partition(":")
-    where = f"agent.factory '{spec.factory}'"
-    added = spec.base_dir is not None and str(spec.base_dir) not in sys.path
-    if added:
-        sys.path.insert(0, str(spec.base_dir))
-    try:
-        factory: Callable[[], Any] = getattr(importlib.import_module(module_name), attribute)
-    except ModuleNotFoundError as exc:
-        raise AgentError(f"{where}: module '{exc.name}' not found beside the manifest or on PYTHONPATH. Fix the name or add its folder to PYTHONPATH.") from exc
-    except AttributeError as exc:
-        raise AgentError(f"{where}: module '{module_name}' has no '{attribute}'. Name a function that returns the agent's nn.Module.") from exc
-    finally:
-        if added:
-            sys.path.remove(str(spec.base_dir))
-    try:
-        module = factory()
-    except Exception as exc:  # noqa: BLE001 - user code
-        raise AgentError(f"{where} failed when called without arguments: {last_line(exc)}.") from exc
-    if not isinstance(module, torch.nn.Module):
-        raise AgentError(f"{where} returned a {type(module).__name__}, not an nn.Module.")
-    return module
-
-
 def first_linear(module: torch.nn.Module) -> tuple[str, int] | None:
     """(name, in_features) of the first nn.Linear, if the module starts with one; TorchScript included."""
     for name, sub in module.named_modules():
@@ -151,49 +124,122 @@ def _input_hint(module: torch.nn.Module) -> str:
     return f" Its first linear layer '{first[0]}' takes {first[1]} features." if first else ""
 
 
-def module_reference(module: torch.nn.Module, path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    """The module's forward as numpy -> numpy, with errors that say what the agent returned."""
+def _select(out: Any, output: int | None, path: Path) -> torch.Tensor:
+    """The action output of a forward's result: the tensor itself, or element `output` of a tuple or list."""
+    if isinstance(out, torch.Tensor):
+        if output not in (None, 0):
+            raise AgentError(f"{path}: agent.output is {output}, but the agent's forward returns one tensor. Remove agent.output.")
+        return out
+    if isinstance(out, (tuple, list)):
+        shapes = ", ".join(f"{k}: {tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}" for k, x in enumerate(out))
+        if output is None:
+            raise AgentError(
+                f"{path}: the agent returns a {type(out).__name__} of {len(out)} elements ({shapes}); pwconvert needs to know "
+                "which one the action comes from. Set agent.output: N to that element's index (and, if another element is "
+                "the latent, agent.latent: {output: M})."
+            )
+        if not 0 <= output < len(out):
+            raise AgentError(f"{path}: agent.output is {output}, but the agent's forward returns {len(out)} elements ({shapes}). Set agent.output to one of 0..{len(out) - 1}.")
+        if not isinstance(out[output], torch.Tensor):
+            raise AgentError(f"{path}: agent.output {output} is a {type(out[output]).__name__}, not a tensor ({shapes}).")
+        return out[output]
+    raise AgentError(
+        f"{path}: the agent returns a {type(out).__name__}; pwconvert needs forward(obs) to return one "
+        "tensor, the final linear layer's output (for an actor-critic, wrap just the actor), or a tuple with agent.output."
+    )
 
-    def forward(obs: np.ndarray) -> np.ndarray:
+
+def module_reference(module: torch.nn.Module, path: Path, output: int | None = None, one_by_one: bool = False) -> Callable[[np.ndarray], np.ndarray]:
+    """The module's forward as numpy -> numpy (its action output), with errors that say what the agent returned.
+
+    `one_by_one`: each state goes through the module alone (batch size 1), as an agent left in train mode sees it.
+    """
+
+    def run(obs: np.ndarray) -> Any:
         with torch.no_grad():
             try:
-                out = module(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
+                batch = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+                if not one_by_one:
+                    return _select(module(batch), output, path).detach().numpy()
+                rows = [_select(module(batch[k : k + 1]), output, path).detach().numpy() for k in range(len(batch))]
+                return np.concatenate(rows) if rows else np.zeros((0,), np.float32)
+            except AgentError:
+                raise
             except Exception as exc:  # noqa: BLE001 - user code
                 raise AgentError(
                     f"{path}: the agent fails on a batch of observations of shape {tuple(obs.shape)} from the "
                     f"environment: {last_line(exc)}.{_input_hint(module)} Check that env.id is the "
                     "environment the agent was trained on."
                 ) from exc
-        if not isinstance(out, torch.Tensor):
-            raise AgentError(
-                f"{path}: the agent returns a {type(out).__name__}; pwconvert needs forward(obs) to return one "
-                "tensor, the final linear layer's output (for an actor-critic, wrap just the actor)."
-            )
-        return out.detach().numpy()
 
-    return forward
+    return run
 
 
 def black_box_from_module(
-    module: torch.nn.Module, obs_shape: tuple[int, ...], fmt: str, path: Path, head: str | None, latent: str | None = None, **extra: Any
+    module: torch.nn.Module, obs_shape: tuple[int, ...], fmt: str, path: Path, head: str | None, latent: str | dict[str, int] | None = None,
+    output: int | None = None, batchnorm: str = "running", **extra: Any
 ) -> BlackBox:
-    """Export the whole agent to ONNX and split it at `latent` or its final linear layer (`extra` fills BlackBox fields)."""
-    reference = module_reference(module, path)
+    """Export the whole agent to ONNX and split it at `latent` or its final linear layer (`extra` fills BlackBox fields).
+
+    `output` picks the action element of a tuple output; `latent` may be `{output: N}` (z is element N).
+    `batchnorm: per_state` exports the agent with each BatchNorm layer normalising each state on its own; the
+    reference it is checked against is the agent with its BatchNorm layers in train mode, one state at a time.
+    """
+    norms = batchnorm_layers(module)
+    reference = module_reference(module, path, output)
     reference(np.zeros((2, *obs_shape), np.float32))  # a shape mismatch is reported here, plainly
+    details = dict(extra.pop("details", None) or {})
+    other = None
+    exported = module
+    if norms:
+        details["batchnorm layers"] = ", ".join(f"{name} ({kind})" for name, kind in norms)
+        details["batchnorm"] = batchnorm
+        problem = per_state_problem(module, obs_shape)
+        if batchnorm == "per_state":
+            if problem is not None:
+                raise AgentError(f"{path}: agent.batchnorm is per_state, but {problem}.")
+            if isinstance(module, torch.jit.ScriptModule):
+                raise AgentError(
+                    f"{path}: agent.batchnorm: per_state needs the agent as a Python torch module (a state dict with "
+                    "agent.factory, or a pickled module): a TorchScript module's BatchNorm layers cannot be replaced for "
+                    "export. Save its state_dict and name the class's factory, or use agent.batchnorm: running."
+                )
+            other = reference
+            reference = module_reference(train_mode_twin(module), path, output, one_by_one=True)
+            exported = per_state_module(module)
+        elif problem is None:
+            other = module_reference(train_mode_twin(module), path, output, one_by_one=True)
+    elif batchnorm == "per_state":
+        raise AgentError(f"{path}: agent.batchnorm is per_state, but the agent has no BatchNorm layer. Remove agent.batchnorm.")
+    example = torch.zeros((2, *obs_shape), dtype=torch.float32)
+    with torch.no_grad():
+        count = _output_count(exported(example))
+    names = ["output"] if count == 1 else [f"output_{k}" for k in range(count)]
     try:
-        model = export_module(module, torch.zeros((2, *obs_shape), dtype=torch.float32), "obs", ["output"])
+        model = export_module(exported, example, "obs", names)
     except RuntimeError as exc:
         raise AgentError(
             f"{path}: the agent could not be exported to ONNX: {last_line(exc)}. pwconvert needs a forward pass "
             "that torch.export or the TorchScript exporter can follow (no data-dependent Python control flow)."
         ) from exc
-    return BlackBox(fmt, path, sha256_file(path), split_agent(model, head, latent, path), reference, **extra)
+    if len(model.graph.output) != count:
+        raise AgentError(
+            f"{path}: the agent's forward returns {count} elements but its ONNX graph has {len(model.graph.output)} outputs "
+            "(nested tuples or dicts are flattened). Make forward return a flat tuple of tensors."
+        )
+    split = split_agent(model, head, latent, path, output)
+    return BlackBox(fmt, path, sha256_file(path), split, reference, details=details, other_batchnorm=other, **extra)
+
+
+def _output_count(out: Any) -> int:
+    return len(out) if isinstance(out, (tuple, list)) else 1
 
 
 def load_torch_black_box(request: LoadRequest) -> BlackBox:
     """TorchScript or torch.save'd agent -> BlackBox; without `observation` the input is the first layer's width."""
     path, fmt, spec, observation, trust = request.path, request.format, request.spec, request.observation, request.trust
-    module = load_torchscript(path) if fmt == "torchscript" else load_torch_module(path, spec, trust)
+    record: dict[str, Any] = {}
+    module = load_torchscript(path) if fmt == "torchscript" else load_torch_module(path, spec, trust, record)
     if observation is None:
         first = first_linear(module)
         if first is None:
@@ -202,4 +248,8 @@ def load_torch_black_box(request: LoadRequest) -> BlackBox:
     else:
         shape = observation.shape
     details = {"factory": spec.factory} if spec.factory and fmt == "torch" else {}
-    return black_box_from_module(module, shape, fmt, path, spec.head, spec.latent, details=details)
+    if record.get("kwargs"):
+        details["factory_kwargs"] = json.dumps(record["kwargs"], sort_keys=True, default=str)
+    return black_box_from_module(
+        module, shape, fmt, path, spec.head, spec.latent, spec.output, spec.batchnorm or "running", details=details, factory=record or None,
+    )

@@ -57,7 +57,7 @@ def compare(
     observation, space = spaces_of(env, manifest.env)
     env.close()
     check_manifest(manifest, observation, space)
-    black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize)
+    black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize, env=manifest.env)
     check_against_env(black_box, manifest, observation, space)
     actions = black_box.action_map(space)
     data = collect_black_box(black_box, manifest, actions, show_progress)
@@ -71,7 +71,9 @@ def compare(
     seeds = [EVALUATION_SEED + 1000 * r for r in range(runs)]
     rows = []
     with Progress("comparing", total=runs * (len(methods) + 1), enabled=show_progress) as bar:
-        expert = [run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=s, episodes=episodes, num_envs=16, keep_obs=False) for s in seeds]
+        explore = manifest.evaluation.epsilon  # every method and the black box meet the same random actions
+        expert = [run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=s, episodes=episodes, num_envs=16, keep_obs=False, epsilon=explore)
+                  for s in seeds]
         bar.advance(runs)
         rows.append({"method": "black-box", "label": "Black box", "reward": _mean_se([e.return_stats()["mean"] for e in expert]), "fidelity": None, "seconds": None})
         for name in methods:
@@ -79,7 +81,7 @@ def compare(
             rewards, fidelity, started = [], [], time.perf_counter()
             for r, seed in enumerate(seeds):
                 policy = labelled(train(setting, manifest.training.seed + r), black_box, actions)
-                visited = run_episodes(manifest.env, policy, seed=seed, episodes=episodes, num_envs=16, keep_obs=False)
+                visited = run_episodes(manifest.env, policy, seed=seed, episodes=episodes, num_envs=16, keep_obs=False, epsilon=explore)
                 rewards.append(visited.return_stats()["mean"])
                 fidelity.append(space.fidelity(visited.actions, visited.extras["reference"]))
                 bar.advance(1)

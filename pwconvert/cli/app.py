@@ -16,61 +16,14 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
-from typer.core import TyperCommand, TyperGroup
 
 from pwconvert import __version__
+from pwconvert.cli.help import Command, Group
 from pwconvert.cli.outcome import note_written
 from pwconvert.errors import PWConvertError
 
-
-def _plain_metavars(params: list[Any]) -> None:
-    """Help shows a flag with no metavar (Typer would show `<bool>`) and an argument by its upper-case name."""
-    for param in params:
-        if param.param_type_name == "argument" and param.metavar is None:
-            param.metavar = param.name.upper()
-        elif getattr(param, "is_flag", False) and param.metavar is None:
-            param.metavar = ""
-
-
-class _Command(TyperCommand):
-    """A command whose help reads `Usage: pwconvert wrap [OPTIONS] AGENT MANIFEST` and shows flags without `<bool>`."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        _plain_metavars(self.params)
-
-    def get_help_option(self, ctx: Any) -> Any:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            _plain_metavars([option])
-        return option
-
-    def collect_usage_pieces(self, ctx: Any) -> list[str]:
-        pieces = [self.options_metavar] if self.options_metavar else []
-        for param in self.get_params(ctx):
-            if param.param_type_name == "argument":  # AGENT, [OBS]: Typer writes {agent}
-                pieces.append(param.metavar if param.required else f"[{param.metavar}]")
-            else:
-                pieces.extend(param.get_usage_pieces(ctx))
-        return pieces
-
-
-class _Group(TyperGroup):
-    """The top-level `pwconvert`: --version and --help without `<bool>`."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        _plain_metavars(self.params)
-
-    def get_help_option(self, ctx: Any) -> Any:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            _plain_metavars([option])
-        return option
-
-
 app = typer.Typer(
-    cls=_Group,
+    cls=Group,
     name="pwconvert",
     help="Wrap a trained RL agent in a Prototype-Wrapper Network and export an interpretable, validated ONNX bundle.",
     no_args_is_help=True,
@@ -153,7 +106,7 @@ def main(
     """pwconvert: interpretable RL agents as ONNX bundles."""
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def wrap(
     agent: Annotated[Path, typer.Argument(help="The trained agent: TorchScript, torch.save'd module or state dict, stable-baselines3 zip, or ONNX.")],
     manifest: Annotated[Path, typer.Argument(help="The prototype manifest (YAML); see schemas/manifest.schema.json.")],
@@ -189,7 +142,8 @@ def _wrap_table(result: Any) -> Table:
         table.add_row(f"[bold]on-policy {result.metric}[/] (bundle drives, {score['states']} states)", f"[bold]{as_text(score['value'])}[/]")
         if "near_tie" in score:
             table.add_row(f"  within {100 * score['near_tie_margin']:.0f}% of the best action value", f"{100 * score['near_tie']:.2f}%")
-        table.add_row(f"reward, bundle ({ev['episodes']} episodes)", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
+        explored = f", epsilon {ev['epsilon']:g}" if ev.get("epsilon") else ""
+        table.add_row(f"reward, bundle ({ev['episodes']} episodes{explored})", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
     for split in ("test", "val", "train"):
         if split in result.fidelity:
@@ -205,7 +159,7 @@ def _wrap_table(result: Any) -> Table:
     return table
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def validate(
     bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
     agent: Annotated[Path | None, typer.Option(help="Also check fidelity against this black box on fresh rollouts.")] = None,
@@ -227,12 +181,13 @@ def validate(
     raise typer.Exit(0 if report.passed else 1)
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def evaluate(
     bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
     agent: Annotated[Path | None, typer.Option(help="The black box: run on the same seeds, and label the states the bundle visits.")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Episodes of each policy.")] = 30,
     seed: Annotated[int, typer.Option(min=0, help="Episode k is reset with seed + k (the default is wrap's evaluation seed).")] = 1_000_000,
+    epsilon: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="Explore: each step executes a seeded random action with this probability, the same draws for the bundle and the black box (default: the evaluation.epsilon the bundle was wrapped with, else 0).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON (schemas/evaluation.schema.json).")] = False,
     record: Annotated[bool, typer.Option(help="Store the result in the bundle's metrics (re-hashed).")] = True,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling the --agent file.")] = False,
@@ -246,13 +201,14 @@ def evaluate(
 
     _check_bundle(bundle)
     _check_agent_option(agent)
-    result = _run(lambda: evaluate_bundle(bundle, agent, episodes, seed, trust_checkpoint, vecnormalize, record, show_progress=_show_progress(progress and not as_json)))
+    result = _run(lambda: evaluate_bundle(bundle, agent, episodes, seed, trust_checkpoint, vecnormalize, record, show_progress=_show_progress(progress and not as_json), epsilon=epsilon))
     if record:  # on stderr, so that --json's stdout stays one JSON document
         err.print(f"updated {bundle}: {RECORDED} (--no-record leaves the bundle untouched)", highlight=False, soft_wrap=True, markup=False)
     if as_json:
         sys.stdout.write(json.dumps(result, indent=2) + "\n")
         return
-    table = Table(title=f"pwconvert evaluate {result['bundle']} ({result['episodes']} episodes from seed {result['seed']})")
+    explored = f", epsilon {result['epsilon']:g}" if result.get("epsilon") else ""
+    table = Table(title=f"pwconvert evaluate {result['bundle']} ({result['episodes']} episodes from seed {result['seed']}{explored})")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("reward, bundle", f"{result['bundle_reward']['mean']:.2f} ± {result['bundle_reward']['se']:.2f}")
@@ -266,7 +222,7 @@ def evaluate(
     out.print(table)
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def compare(
     agent: Annotated[Path, typer.Argument(help="The black box checkpoint.")],
     manifest: Annotated[Path, typer.Argument(help="The manifest: data, prototypes, W' and training settings for every method.")],
@@ -300,17 +256,22 @@ def compare(
         markdown.write_text(markdown_table(result))
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def init(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str, typer.Option(help="Gymnasium id the agent acts in.")],
     output: Annotated[Path | None, typer.Option("-o", "--output", help="Write the manifest here instead of printing it.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
+    factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module (looked up beside -o's file, else here).")] = None,
+    factory_kwargs: Annotated[str | None, typer.Option(help="The factory's keyword arguments as a JSON object, e.g. '{\"h\": 84, \"w\": 84}'.")] = None,
+    agent_output: Annotated[int | None, typer.Option("--output-index", min=0, help="For a forward returning a tuple: the element the action comes from (agent.output).")] = None,
 ) -> None:
     """Write a starter manifest: actions named from the environment, one prototype per action (or +/- per dimension)."""
     from pwconvert.manifest.starter import starter_manifest
 
-    text = _run(lambda: starter_manifest(agent, env, trust_checkpoint))
+    kwargs = _json_object(factory_kwargs, "--factory-kwargs")
+    base_dir = output.resolve().parent if output is not None else None
+    text = _run(lambda: starter_manifest(agent, env, trust_checkpoint, factory=factory, factory_kwargs=kwargs, base_dir=base_dir, output=agent_output))
     if output is None:
         sys.stdout.write(text)  # verbatim: a console would wrap long lines
         return
@@ -318,7 +279,24 @@ def init(
     err.print(f"wrote {output}; edit the names, then run: pwconvert wrap {agent} {output}", highlight=False)
 
 
-@app.command(cls=_Command)
+def _json_object(text: str | None, option: str) -> dict[str, Any] | None:
+    """A JSON object given on the command line, or a bad-input error naming the option."""
+    import json
+
+    from pwconvert.errors import ManifestError
+
+    if text is None:
+        return None
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        _fail(ManifestError(f"{option}: not valid JSON ({exc}); give an object such as '{{\"h\": 84, \"w\": 84}}'."))
+    if not isinstance(value, dict):
+        _fail(ManifestError(f"{option}: a JSON object (keyword arguments) is needed, not a {type(value).__name__}."))
+    return value
+
+
+@app.command(cls=Command)
 def explain(
     bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
     obs: Annotated[Path | None, typer.Argument(help="One observation saved with numpy.save (.npy).")] = None,
@@ -357,19 +335,21 @@ def explain(
     out.print(f"wrote {target}", highlight=False)
 
 
-@app.command(cls=_Command)
+@app.command(cls=Command)
 def inspect(
     agent: Annotated[Path, typer.Argument(help="The trained agent checkpoint.")],
     env: Annotated[str | None, typer.Option(help="Gymnasium id the agent acts in: gives the spaces and checks the split on real states.")] = None,
     head: Annotated[str | None, typer.Option(help="Name of the final linear layer, if not detected.")] = None,
     latent: Annotated[str | None, typer.Option(help="The layer whose output is the latent (agent.latent).")] = None,
+    output: Annotated[int | None, typer.Option("--output-index", min=0, help="For a forward returning a tuple: the element the action comes from (agent.output).")] = None,
     factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
+    manifest: Annotated[Path | None, typer.Option(help="Take the agent keys (format, head, latent, output, factory, factory_kwargs, batchnorm) and the env from this manifest.")] = None,
 ) -> None:
     """Show what pwconvert sees in a checkpoint: format, linear layers, latent candidates, the split, spaces."""
     from pwconvert.agents.inspection import inspect_agent
 
-    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory, latent))
+    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory, latent, manifest, output))
     table = Table(title=f"pwconvert inspect {agent}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")

@@ -122,13 +122,27 @@ def render_model_card(meta: dict[str, Any]) -> str:
         f"- black box: `{meta['source_agent']['file']}` ({meta['source_agent']['format']}), sha256 `{meta['source_agent']['sha256']}`, "
         f"latent z = {latent_text(meta['source_agent'])}, latent size {meta['source_agent']['latent_size']}",
         f"- data: {meta['data']['episodes']} episodes, {meta['data']['states']} states, seed {meta['data']['seed']}; "
-        f"split by {meta['data']['split']['unit']}",
+        f"split by {meta['data']['split']['unit']}{exploration_text(meta)}",
+        *(f"- **warning**: {w}" for w in meta["data"].get("warnings") or ()),
         f"- training: {training_text(meta['training'])}, batch {meta['training']['batch_size']}, "
         f"lr {meta['training']['lr']:g}, prototype size {meta['training']['prototype_size']}, seed {meta['training']['seed']}",
         f"- validate with `pwconvert validate {meta['name']}.pwnet`",
         "",
     ]
     return "\n".join(lines)
+
+
+def exploration_text(meta: dict[str, Any]) -> str:
+    """`; epsilon 0.05 while collecting (labels: the black box's greedy action), 0.05 in evaluation; 30 distinct episodes`."""
+    data, evaluation = meta["data"], meta["metrics"].get("evaluation") or {}
+    parts = []
+    if data.get("epsilon"):
+        parts.append(f"epsilon {data['epsilon']:g} while collecting (labels: the black box's greedy action)")
+    if evaluation.get("epsilon"):
+        parts.append(f"epsilon {evaluation['epsilon']:g} in the evaluation episodes (the same random actions for the bundle and the black box)")
+    if "distinct_episodes" in data:
+        parts.append(f"{data['distinct_episodes']} distinct episodes")
+    return "".join(f"; {p}" for p in parts)
 
 
 def describe_selection(proto: dict[str, Any]) -> str:
@@ -169,9 +183,10 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
         (f"{metric} vs black box, training episodes", fidelity_text(fid.get("train"), metric)),
     ]
     if evaluation.get("pwnet"):
+        explored = f", epsilon {evaluation['epsilon']:g}" if evaluation.get("epsilon") else ""
         rows += [
-            (f"reward, this bundle ({evaluation['episodes']} episodes)", score_text(evaluation["pwnet"])),
-            ("reward, black box (same seeds)", score_text(evaluation.get("black_box"))),
+            (f"reward, this bundle ({evaluation['episodes']} episodes{explored})", score_text(evaluation["pwnet"])),
+            ("reward, black box (same seeds" + (", same random actions)" if explored else ")"), score_text(evaluation.get("black_box"))),
         ]
     dagger = meta["metrics"].get("dagger") or {}
     if len(dagger.get("rounds", [])) > 1:

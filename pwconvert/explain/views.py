@@ -6,15 +6,16 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from pwconvert.errors import ManifestError
-from pwconvert.manifest import Manifest
+from pwconvert.manifest import EnvSpec, Manifest
 from pwconvert.pipeline.collect import Trajectories, replay_frame
 from pwconvert.pipeline.select import PrototypeChoice
+from pwconvert.spaces import ObservationSpace
 
 
 def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool, action_name: str) -> Image.Image:
     """What a person sees: the scene (the user's image or the rendered frame) above the agent's own view of it."""
     title = f"{proto.spec.name}  ({action_name}, W' {proto.spec.weight:+g})"
-    view = observation_view(proto.state, title, list(manifest.env.observation_labels) or None)
+    view = observation_view(agent_input(manifest.env, proto.state), title, list(manifest.env.observation_labels) or None)
     scene = None
     if proto.spec.state.image is not None:
         try:
@@ -31,6 +32,19 @@ def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectori
     sheet.paste(scene, ((width - scene.width) // 2, 0))
     sheet.paste(view, ((width - view.width) // 2, scene.height))
     return sheet
+
+
+def agent_input(env: EnvSpec, state: np.ndarray) -> np.ndarray:
+    """`state` (as env.step returns it) as the agent sees it: after env.preprocess and the env.stack order, if declared."""
+    if not env.preprocess and env.stack is None:
+        return state
+    from pwconvert.agents.preprocess import agent_view
+    from pwconvert.manifest.preprocess import plan
+
+    state = np.asarray(state)
+    raw = ObservationSpace(tuple(state.shape), np.zeros(state.shape, np.float32), np.full(state.shape, 255, np.float32), state.dtype.name)
+    found = plan(env.preprocess, env.stack, raw)
+    return agent_view(found, state) if found is not None else state
 
 
 def _rendered(manifest: Manifest, data: Trajectories, row: int) -> np.ndarray | None:

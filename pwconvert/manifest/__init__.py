@@ -14,6 +14,7 @@ from typing import Any, Literal
 import yaml
 
 from pwconvert.errors import ManifestError
+from pwconvert.manifest.preprocess import StackSpec, parse_steps, steps_to_json
 from pwconvert.schema_validation import schema_problems
 
 StateKind = Literal["select", "index", "file", "ideal"]
@@ -26,24 +27,61 @@ class AgentSpec:
     """auto | torch | torchscript | sb3 | onnx; auto detects the format from the file's content."""
     head: str | None = None
     """Module path of the final linear layer; found from the graph when None."""
-    latent: str | None = None
-    """The layer whose output is z (a module path; for ONNX agents a tensor or node name). With it the agent's output
-    may be any computation on z (dueling, several branches, quantiles): the wrapper imitates the agent's action."""
+    latent: str | dict[str, int] | None = None
+    """The layer whose output is z (a module path; for ONNX agents a tensor or node name), or `{output: N}`: z is
+    element N of the forward's tuple output (graph output N of an ONNX agent). With it the agent's output may be any
+    computation on z (dueling, several branches, quantiles): the wrapper imitates the agent's action."""
+    output: int | None = None
+    """For a forward that returns a tuple (or list), or an ONNX graph with several outputs: the element (output) the
+    action comes from. None: the forward must return one tensor (an ONNX agent's first output is used)."""
     factory: str | None = None
     """For a state dict: 'package.module:function' that builds the module the weights belong to."""
+    factory_kwargs: dict[str, Any] | None = None
+    """Keyword arguments the factory is called with (`{h: 84, w: 84, output_size: 6}`); None: no arguments."""
+    batchnorm: str | None = None
+    """running (None: not set, running): BatchNorm layers use their running statistics (eval mode); per_state: each
+    state is normalised with its own statistics, as a module left in train mode does at batch size 1 (torch modules
+    built in Python only)."""
     base_dir: Path | None = None
     """The manifest's directory, searched first for the factory's module."""
     q_values: bool | None = None
     """Whether the agent's outputs are action values (DQN family), for the near-tie agreement; None: known for SB3
     zips (DQN, QR-DQN), else taken as not."""
+    expected_factory_sha256: str | None = None
+    """When reloading a bundle's source agent: the sha256 the factory's source file had at wrap time (a changed
+    factory is refused). Not a manifest key."""
+
+    @property
+    def latent_layer(self) -> str | None:
+        """agent.latent when it names a layer (or tensor), else None."""
+        return self.latent if isinstance(self.latent, str) else None
+
+    @property
+    def latent_output(self) -> int | None:
+        """N of `agent.latent: {output: N}`, else None."""
+        return int(self.latent["output"]) if isinstance(self.latent, dict) else None
+
+    def to_json(self) -> dict[str, Any]:
+        """The agent keys as the manifest gave them, for bundle.json (source_agent.spec)."""
+        keys = ("format", "head", "latent", "output", "factory", "factory_kwargs", "batchnorm", "q_values")
+        return {key: getattr(self, key) for key in keys}
 
     @classmethod
     def from_source(cls, source: dict[str, Any]) -> AgentSpec:
-        """The spec that loads a bundle's source agent the way wrap did (factories found from the current directory)."""
+        """The spec that loads a bundle's source agent the way wrap did.
+
+        A factory is looked for first in the directory wrap found it in (source_agent.factory.dir), then in the
+        current directory; bundles from before source_agent.spec are reloaded from head/latent/details.
+        """
+        recorded = source.get("spec")
+        factory = source.get("factory") or {}
+        found_in = Path(factory["dir"]) if factory.get("dir") and Path(factory["dir"]).is_dir() else Path.cwd()
+        if isinstance(recorded, dict):
+            return cls(**{k: v for k, v in recorded.items() if k != "format"}, base_dir=found_in, expected_factory_sha256=factory.get("sha256"))
         head = source.get("head")
         return cls(
             head=head, latent=None if head else source.get("latent"), factory=(source.get("details") or {}).get("factory"),
-            base_dir=Path.cwd(), q_values=source.get("q_values"),
+            base_dir=found_in, q_values=source.get("q_values"),
         )
 
 
@@ -57,15 +95,24 @@ class EnvSpec:
     """Names of the observation features, for charts of prototype states."""
     wrappers: tuple[tuple[str, dict[str, Any]], ...] = ()
     """gymnasium observation wrappers applied after make, in order: (name, keyword arguments)."""
+    preprocess: tuple[tuple[str, Any], ...] = ()
+    """Declared per-frame steps (step name, value), run inside the bundle's graph (pwconvert/manifest/preprocess.py)."""
+    stack: StackSpec | None = None
+    """Frame stacking after the wrappers (FrameStackObservation), and the stack order the agent sees."""
 
     def to_json(self) -> dict[str, Any]:
         """As recorded in bundle.json: what an app must reproduce to feed the bundle."""
-        return {
+        recorded = {
             "id": self.id,
             "kwargs": self.kwargs,
             "observation_labels": list(self.observation_labels),
             "wrappers": [{"name": name, "kwargs": options} for name, options in self.wrappers],
         }
+        if self.stack is not None:
+            recorded["stack"] = self.stack.to_json()
+        if self.preprocess:
+            recorded["preprocess"] = steps_to_json(self.preprocess)
+        return recorded
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> EnvSpec:
@@ -74,6 +121,8 @@ class EnvSpec:
             kwargs=dict(data.get("kwargs") or {}),
             observation_labels=tuple(data.get("observation_labels") or ()),
             wrappers=tuple((w["name"], dict(w.get("kwargs") or {})) for w in data.get("wrappers") or ()),
+            preprocess=parse_steps(data.get("preprocess")),
+            stack=StackSpec.from_json(data.get("stack")),
         )
 
 
@@ -87,6 +136,9 @@ class DataSpec:
     """Episode k is reset with seed `seed + k`, whatever the number of parallel environments."""
     num_envs: int = 16
     """Environments stepped together; one batched black-box call per step (16 reach the env's own speed: benchmarks/)."""
+    epsilon: float = 0.0
+    """Exploration while collecting (and in DAgger rounds): with this probability a step executes a uniform random action
+    (seeded per episode); the label kept for training is always the black box's greedy action."""
 
 
 @dataclass(frozen=True)
@@ -165,6 +217,11 @@ class EvaluationSpec:
     """Episodes of the exported ONNX policy run after wrapping to measure its reward (0 skips)."""
     seed: int = 1_000_000
     """First evaluation seed; far from the data seeds so the bundle is scored on unseen episodes."""
+    epsilon: float = 0.0
+    """Exploration in the evaluation episodes: the bundle and the black box execute the same seeded random actions."""
+    familiarity_target: float = 0.05
+    """Share of in-distribution states the bundle's familiarity threshold may flag unfamiliar (measured on the
+    evaluation episodes)."""
 
 
 @dataclass(frozen=True)
@@ -261,6 +318,7 @@ def parse_manifest(raw: Any, path: Path, lines: dict[tuple[Any, ...], int] | Non
         steps=steps,
         seed=data_raw.get("seed", DataSpec.seed),
         num_envs=data_raw.get("num_envs", DataSpec.num_envs),
+        epsilon=float(data_raw.get("epsilon", DataSpec.epsilon)),
     )
     actions = tuple(_parse_action(a, base) for a in raw["actions"])
     names = [p.name for a in actions for p in a.prototypes]

@@ -43,6 +43,11 @@ def _names(env: object, env_id: str, count: int, features: int) -> tuple[list[st
     return actions, labels
 
 
+def _shown(latent: str | dict | None) -> str:
+    """'features', or element N of the forward's tuple output, for the starter's header."""
+    return f"element {latent['output']} of the forward's output" if isinstance(latent, dict) else f"'{latent}'"
+
+
 def _unique(names: list[str]) -> list[str]:
     """Append a counter to repeated names (Atari has duplicate meanings in some games)."""
     seen: dict[str, int] = {}
@@ -53,12 +58,20 @@ def _unique(names: list[str]) -> list[str]:
     return out
 
 
-def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None) -> str:
-    """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent."""
+def starter_manifest(
+    agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None, factory: str | None = None, factory_kwargs: dict | None = None,
+    base_dir: Path | None = None, output: int | None = None,
+) -> str:
+    """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent.
+
+    A state dict needs `factory` ('package.module:function', looked up in `base_dir`, else the current directory,
+    where the manifest should then be written) and, if it takes any, `factory_kwargs`.
+    """
     env_spec = EnvSpec(env_id, kwargs or {})
     env = make_env(env_spec)
     observation, space = spaces_of(env, env_spec)
-    black_box, suggested = load_or_suggest(agent, AgentSpec(), observation, trust)
+    spec = AgentSpec(factory=factory, factory_kwargs=factory_kwargs or None, base_dir=base_dir or Path.cwd(), output=output)
+    black_box, suggested = load_or_suggest(agent, spec, observation, trust)
     actions, labels = _names(env, env_id, space.size, int(np.prod(observation.shape)) if len(observation.shape) == 1 else -1)
     env.close()
     entries = []
@@ -83,7 +96,11 @@ def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict
     manifest = {
         "pwconvert": 1,
         "name": default_name(env_id),
-        "agent": {"format": black_box.format, **({"head": black_box.head.name} if black_box.head is not None else {"latent": black_box.split.latent})},
+        "agent": {
+            "format": black_box.format, **({"head": black_box.head.name} if black_box.head is not None else {"latent": suggested or black_box.split.latent}),
+            **({"output": output} if output is not None else {}),
+            **({"factory": factory} if factory else {}), **({"factory_kwargs": factory_kwargs} if factory_kwargs else {}),
+        },
         "env": {"id": env_id, **({"kwargs": kwargs} if kwargs else {}), **({"observation_labels": labels} if labels else {})},
         "data": {"episodes": 30, "seed": 0},
         "actions": entries,
@@ -91,8 +108,11 @@ def starter_manifest(agent: Path, env_id: str, trust: bool = False, kwargs: dict
     parse_manifest(manifest, Path("manifest.yaml"))  # what init writes, wrap must accept
     header = (
         f"# Starter pwconvert manifest for {agent.name} on {env_id}, written by `pwconvert init`.\n"
-        + (f"# The agent's output is not one final linear layer: z is taken from '{suggested}', the layer every path to\n"
+        + (f"# The agent's output is not one final linear layer: z is taken from {_shown(suggested)}, what every path to\n"
            "# its output passes through (`pwconvert inspect` lists the other candidates for agent.latent).\n" if suggested else "")
+        + ("# The agent has BatchNorm layers: set agent.batchnorm to running (eval mode) or per_state (each state normalised\n"
+           "# by its own statistics, as a module left in train mode at batch size 1); `pwconvert inspect --env` compares them.\n"
+           if black_box.other_batchnorm is not None else "")
         + "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
         "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: class_mean}.\n"
     )

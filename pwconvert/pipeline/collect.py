@@ -7,15 +7,26 @@ recorded actions (that is how prototype frames are rendered without keeping ever
 Observations are kept in the environment's own dtype (uint8 pixels stay uint8). Large ones (pixels) go to a
 memory-mapped file instead of memory, and a scoring run can skip them altogether (`keep_obs=False`), labelling the
 states it visits as it goes (`labelled`).
+
+Exploration (`epsilon`, the paper's 0.05): at every step of episode k a generator seeded from (seed + k) draws a
+uniform number and a uniform random action, whether or not it is used, and the random action is executed when the
+number is below epsilon. The draws depend only on the episode and the step, so they are the same whatever
+`num_envs` is and for every policy run on the same seeds (the bundle and the black box explore alike). A continuous
+action's random action is uniform over its Box (an unbounded side draws from [-1, 1], as `random_policy`). The
+policy's own (greedy) action is what `Trajectories.actions` keeps, the label; what the environment was given is
+`Trajectories.executed`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +46,8 @@ Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
 
 ON_DISK_ELEMENTS = 4096
 """Observations with at least this many elements (pixels) are stored in a memory-mapped file."""
+EXPLORATION_STREAM = 0x65707369
+"""Mixed into each episode's seed for its exploration draws, so they are a stream apart from the environment's."""
 
 
 class Rows:
@@ -91,6 +104,21 @@ STORE_PREFIX = "pwconvert-obs-"
 """Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
 
 
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM (delivered when the block ends) so that an interrupt cannot fall between creating a
+    temporary folder and registering what removes it (a wrap interrupted mid-collection then leaves nothing)."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 class _ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
@@ -105,8 +133,10 @@ class _ObsStore:
             self.sample = batch[0]
             if batch[0].size >= ON_DISK_ELEMENTS:
                 remove_leftovers(Path(tempfile.gettempdir()), STORE_PREFIX)  # stores of killed wraps
-                self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
-                self.file = open(self.folder / "obs.bin", "wb")
+                with _interrupts_held():  # the folder never exists without the finalizer that removes it
+                    self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
+                    self.file = open(self.folder / "obs.bin", "wb")
+                    self._cleanup = weakref.finalize(self, _close_and_remove, self.file, self.folder)
         if self.file is not None:
             self.file.write(np.ascontiguousarray(batch).tobytes())
         else:
@@ -117,7 +147,10 @@ class _ObsStore:
         if self.file is None:
             return np.concatenate(self.batches)[order]
         self.file.close()
-        return Rows(self.folder / "obs.bin", self.sample.dtype, (self.count, *self.sample.shape), order, self.folder)
+        with _interrupts_held():  # the Rows' own finalizer takes over the folder
+            rows = Rows(self.folder / "obs.bin", self.sample.dtype, (self.count, *self.sample.shape), order, self.folder)
+            self._cleanup.detach()
+        return rows
 
 
 @dataclass
@@ -133,6 +166,23 @@ class Trajectories:
     episode_returns: np.ndarray  # (E,) float64
     episode_lengths: np.ndarray  # (E,)
     episode_complete: np.ndarray  # (E,) bool: ended by the env, not cut by a step budget
+    executed: np.ndarray | None = None  # (N, ...) the actions env.step was given, when exploration replaced some
+    explored: np.ndarray | None = None  # (N,) bool: the step executed a random action (epsilon > 0 only)
+    epsilon: float = 0.0
+
+    @property
+    def taken(self) -> np.ndarray:
+        """The actions the environment executed (the labels `actions` unless exploring)."""
+        return self.actions if self.executed is None else self.executed
+
+    def distinct_episodes(self) -> int:
+        """Episodes that differ in what was executed or what they returned (a deterministic env repeats itself)."""
+        taken = self.taken
+        signatures = set()
+        for e in range(len(self.episode_seeds)):
+            rows = self.episode == e
+            signatures.add((int(self.episode_lengths[e]), float(self.episode_returns[e]), np.ascontiguousarray(taken[rows]).tobytes()))
+        return len(signatures)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -165,6 +215,18 @@ class _Slot:
     episode: int = -1
     step: int = 0
     total: float = 0.0
+    rng: np.random.Generator | None = None  # the episode's exploration draws
+
+
+def _explorer(space: Any) -> Callable[[np.random.Generator], Any]:
+    """A uniform random action of a gymnasium Discrete or Box space, drawn from the given generator."""
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Discrete):
+        return lambda rng: int(space.start) + int(rng.integers(int(space.n)))
+    low = np.where(np.isfinite(space.low), space.low, -1.0)
+    high = np.where(np.isfinite(space.high), space.high, 1.0)
+    return lambda rng: rng.uniform(low, high).astype(space.dtype)
 
 
 def run_episodes(
@@ -176,13 +238,18 @@ def run_episodes(
     num_envs: int = 8,
     progress: Progress | None = None,
     keep_obs: bool = True,
+    epsilon: float = 0.0,
 ) -> Trajectories:
-    """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call."""
+    """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call; with
+    `epsilon`, each step executes a seeded random action with that probability (the module's docstring)."""
     if (episodes is None) == (steps is None):
         raise ValueError("give exactly one of episodes and steps")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     width = min(num_envs, episodes) if episodes is not None else num_envs
     slots = [_Slot(make_env(spec)) for _ in range(width)]
-    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": []}
+    explore = _explorer(slots[0].env.action_space) if epsilon > 0 else None
+    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": []}
     store = _ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
     seeds: list[int] = []
@@ -198,6 +265,8 @@ def run_episodes(
             return False
         slot.episode, slot.step, slot.total = len(seeds), 0, 0.0
         seeds.append(seed + slot.episode)
+        if explore is not None:
+            slot.rng = np.random.default_rng([EXPLORATION_STREAM, seeds[-1]])
         returns.append(0.0)
         lengths.append(0)
         complete.append(False)
@@ -219,9 +288,18 @@ def run_episodes(
         for key, value in info.items():
             extras.setdefault(key, []).append(value)
         collected += len(active)
+        executed = actions
+        if explore is not None:  # every step draws both, used or not, so the streams stay aligned across policies
+            draws = [(slot.rng.random(), explore(slot.rng)) for slot in active]
+            chosen = np.array([u < epsilon for u, _ in draws])
+            executed = actions.copy()
+            for i in np.flatnonzero(chosen):
+                executed[i] = draws[i][1]
+            rows["executed"].append(executed)
+            rows["explored"].append(chosen)
         still = []
         # Python ints for Discrete (what gymnasium expects), rows of the array for Box
-        for slot, action in zip(active, actions.tolist() if actions.ndim == 1 else actions):
+        for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed):
             slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
             slot.step += 1
             slot.total += reward
@@ -254,6 +332,9 @@ def run_episodes(
         episode_returns=np.array(returns, np.float64),
         episode_lengths=np.array(lengths, np.int64),
         episode_complete=np.array(complete, bool),
+        executed=np.concatenate(rows["executed"])[order] if explore is not None else None,
+        explored=np.concatenate(rows["explored"])[order] if explore is not None else None,
+        epsilon=float(epsilon),
     )
 
 
@@ -277,8 +358,9 @@ def replay_frame(spec: EnvSpec, data: Trajectories, row: int) -> np.ndarray | No
     env = make_env(spec, render=True)
     try:
         obs, _ = env.reset(seed=int(data.episode_seeds[episode]))
-        for action in data.actions[(data.episode == episode) & (data.step < step)]:
-            obs, *_ = env.step(action.item() if data.actions.ndim == 1 else action)
+        taken = data.taken
+        for action in taken[(data.episode == episode) & (data.step < step)]:
+            obs, *_ = env.step(action.item() if taken.ndim == 1 else action)
         if not np.allclose(np.asarray(obs, np.float32), data.obs[row], rtol=1e-5, atol=1e-6):
             return None  # the environment is not deterministic under its seed
         frame = env.render()

@@ -22,11 +22,21 @@ PLUGINS = {"ALE": "ale_py"}
 """Environment namespaces whose ids register when their package is imported."""
 
 
+def as_tuples(value: Any) -> Any:
+    """YAML and JSON lists as tuples, nested too (dict values kept as dicts): gymnasium checks `isinstance(shape, tuple)`
+    (ResizeObservation's shape, AtariPreprocessing's screen_size), and a tuple works wherever a list did."""
+    if isinstance(value, list | tuple):
+        return tuple(as_tuples(v) for v in value)
+    if isinstance(value, dict):
+        return {k: as_tuples(v) for k, v in value.items()}
+    return value
+
+
 def make_env(spec: EnvSpec, render: bool = False) -> Any:
     """`gymnasium.make(id, **kwargs)` and the declared wrappers, with `render_mode="rgb_array"` when frames are wanted."""
     import gymnasium as gym
 
-    kwargs = dict(spec.kwargs)
+    kwargs = as_tuples(dict(spec.kwargs))
     if render:
         kwargs["render_mode"] = "rgb_array"
     namespace = spec.id.split("/")[0] if "/" in spec.id else None
@@ -38,7 +48,9 @@ def make_env(spec: EnvSpec, render: bool = False) -> Any:
     try:
         env = gym.make(spec.id, **kwargs)
         for name, options in spec.wrappers:
-            env = getattr(gym.wrappers, name)(env, **options)
+            env = getattr(gym.wrappers, name)(env, **as_tuples(dict(options)))
+        if spec.stack is not None:  # env.stack: after the wrappers; env.preprocess runs in the graph (pwconvert/manifest/preprocess.py)
+            env = gym.wrappers.FrameStackObservation(env, spec.stack.frames, padding_type=spec.stack.padding)
         return env
     except gym.error.Error as exc:
         raise EnvironmentSpecError(

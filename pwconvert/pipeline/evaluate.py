@@ -3,7 +3,9 @@
 The bundle runs through `pwconvert.runtime` (16 environments per onnxruntime call); with an agent, the black box runs
 on the same seeds and labels the states the bundle visits. Everything follows from (bundle, agent, episodes, seed):
 the same arguments give the same numbers. The default seed is the one `wrap` evaluates with (far from the data
-seeds), so a default evaluation reproduces wrap's figures. The result is recorded in the bundle's metrics (re-hashed).
+seeds), so a default evaluation reproduces wrap's figures; so is the default exploration (the `evaluation.epsilon`
+the bundle records). With `epsilon` both policies execute the same seeded random actions (pipeline.collect), so their
+rewards compare. The result is recorded in the bundle's metrics (re-hashed).
 """
 
 from __future__ import annotations
@@ -39,10 +41,15 @@ def evaluate_bundle(
     vecnormalize: str | Path | None = None,
     record: bool = True,
     show_progress: bool = False,
+    epsilon: float | None = None,
 ) -> dict[str, Any]:
-    """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate."""
+    """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate.
+
+    `epsilon` None: the exploration wrap evaluated the bundle with (0 for a bundle that records none)."""
     path = Path(path)
     bundle = Bundle.load(path)
+    if epsilon is None:
+        epsilon = recorded_epsilon(bundle.meta)
     env = EnvSpec.from_json(bundle.meta["env"])
     threshold = bundle.familiarity_threshold
 
@@ -57,19 +64,20 @@ def evaluate_bundle(
     if black_box is not None:
         policy = labelled(policy, black_box, black_box.action_map(bundle.action_space))
     with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
-        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
+        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False, epsilon=epsilon)
         result: dict[str, Any] = {
             "pwconvert_evaluation": EVALUATION_FORMAT,
             "bundle": bundle.meta["name"],
             "env": env.id,
             "episodes": episodes,
             "seed": seed,
+            "epsilon": float(epsilon),
             "states": len(ours),
             "bundle_reward": _rewards(ours),
             "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
         }
         if black_box is not None:
-            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar))
+            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar, epsilon))
     if record:
         meta = dict(bundle.meta)
         meta["metrics"] = {**meta["metrics"], "evaluate": result}
@@ -77,17 +85,25 @@ def evaluate_bundle(
     return result
 
 
+def recorded_epsilon(meta: dict[str, Any]) -> float:
+    """The exploration of wrap's own evaluation of this bundle (metrics.evaluation.epsilon; 0 when absent)."""
+    return float(((meta.get("metrics") or {}).get("evaluation") or {}).get("epsilon", 0.0))
+
+
 def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Path | None):
     from pwconvert.agents import load_black_box
 
     source = bundle.meta["source_agent"]
     spec = AgentSpec.from_source(source)
-    return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize)
+    return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize, env=EnvSpec.from_json(bundle.meta["env"]))
 
 
-def _against_black_box(agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress) -> dict[str, Any]:
+def _against_black_box(
+    agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress, epsilon: float = 0.0,
+) -> dict[str, Any]:
     actions = black_box.action_map(bundle.action_space)
-    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False)
+    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False,
+                          epsilon=epsilon)
     metric = "accuracy" if bundle.action_space.discrete else "mse"
     digest = sha256_file(agent)
     return {

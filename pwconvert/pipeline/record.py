@@ -7,7 +7,7 @@ from it here, so the pipeline reads as its stages and the bundle's contents read
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from typing import Any
 
@@ -57,6 +57,8 @@ class WrapRun:
     session_options: dict[str, Any]
     latencies: dict[str, float]
     familiarity: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+    """What the wrap warned about the data (pipeline.diagnostics)."""
 
 
 def graph_metadata(manifest: Manifest, prototypes: list[PrototypeChoice], action_space: ActionSpace, obs_shape: tuple[int, ...]) -> dict[str, Any]:
@@ -142,6 +144,9 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             "latent_size": black_box.latent_size,
             "split_check_max_abs_diff": run.split_diff,
             "details": black_box.details,
+            "spec": manifest.agent.to_json(),
+            "factory": black_box.factory,
+            "batchnorm": black_box.batchnorm_check,
         },
         "env": manifest.env.to_json(),
         "observation_space": run.observation.to_json(),
@@ -172,6 +177,10 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             "states": len(data),
             "seed": manifest.data.seed,
             "num_envs": manifest.data.num_envs,
+            "epsilon": manifest.data.epsilon,
+            "explored_share": float(data.explored.mean()) if data.explored is not None else 0.0,
+            "distinct_episodes": data.distinct_episodes(),
+            "warnings": list(run.warnings),
             "split": {"unit": run.splits.unit, "train": len(run.splits.train), "val": len(run.splits.val), "test": len(run.splits.test)},
             "black_box_return": data.return_stats(),
         },

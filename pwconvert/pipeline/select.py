@@ -13,6 +13,7 @@ import numpy as np
 
 from pwconvert.errors import ManifestError
 from pwconvert.manifest import Manifest, PrototypeSpec
+from pwconvert.manifest.preprocess import plan
 from pwconvert.pipeline.collect import Trajectories
 from pwconvert.pipeline.selectors import SELECTORS, Candidates, NoCandidate
 from pwconvert.spaces import ActionSpace, ObservationSpace
@@ -38,6 +39,10 @@ def _where(manifest: Manifest, action: int, position: int | None = None) -> str:
 def check_manifest(manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> None:
     """Checks that need the environment's spaces, run before any data is collected."""
     env = manifest.env.id
+    try:
+        plan(manifest.env.preprocess, manifest.env.stack, observation)  # env.preprocess steps must fit the env's frames
+    except ManifestError as exc:
+        raise ManifestError(f"{manifest.path}: {exc} ({env} gives observations of shape {observation.shape}, {observation.dtype}, after env.wrappers and env.stack.)") from exc
     if len(manifest.actions) != action_space.size:
         kind = f"{action_space.size} discrete actions" if action_space.discrete else f"{action_space.size} action dimensions"
         raise ManifestError(f"{manifest.path}: actions lists {len(manifest.actions)} entries but {env} has {kind}; list exactly one entry per action, in order.")

@@ -26,17 +26,19 @@ class DataSource(Protocol):
 
 @dataclass(frozen=True)
 class LiveEnv:
-    """The manifest's environment stepped in this process, `num_envs` at a time (one batched policy call per step)."""
+    """The manifest's environment stepped in this process, `num_envs` at a time (one batched policy call per step);
+    `epsilon` explores (pipeline.collect: seeded per episode, the label stays the policy's greedy action)."""
 
     env: EnvSpec
     num_envs: int
+    epsilon: float = 0.0
 
     def collect(self, policy: Policy, seed: int, episodes: int | None = None, steps: int | None = None, progress: Progress | None = None) -> Trajectories:
-        return run_episodes(self.env, policy, seed=seed, episodes=episodes, steps=steps, num_envs=self.num_envs, progress=progress)
+        return run_episodes(self.env, policy, seed=seed, episodes=episodes, steps=steps, num_envs=self.num_envs, progress=progress, epsilon=self.epsilon)
 
 
 SOURCES: dict[str, Callable[[Manifest], DataSource]] = {
-    "local": lambda manifest: LiveEnv(manifest.env, manifest.data.num_envs),
+    "local": lambda manifest: LiveEnv(manifest.env, manifest.data.num_envs, manifest.data.epsilon),
 }
 
 

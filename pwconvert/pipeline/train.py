@@ -24,7 +24,7 @@ from pwconvert.pipeline.model import PWNet
 from pwconvert.progress import Progress
 
 _EVAL_CHUNK = 65536
-_MIN_EPISODES_FOR_EPISODE_SPLIT = 5
+MIN_EPISODES_FOR_EPISODE_SPLIT = 5
 _BLOCKS = 10
 
 
@@ -40,7 +40,7 @@ class Splits:
 def split_rows(episode: np.ndarray, holdout: float, validation: float, seed: int) -> Splits:
     """Row indices of the train, validation and held-out test sets, by whole episodes."""
     episodes = np.unique(episode)
-    if len(episodes) >= _MIN_EPISODES_FOR_EPISODE_SPLIT:
+    if len(episodes) >= MIN_EPISODES_FOR_EPISODE_SPLIT:
         unit, groups = "episode", [np.flatnonzero(episode == e) for e in episodes]
     else:
         unit, groups = "block", np.array_split(np.arange(len(episode)), _BLOCKS)

@@ -267,10 +267,12 @@ def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed
     source = meta["source_agent"]
     agent_spec = AgentSpec.from_source(source)
     with status("loading the agent", show_progress):
-        black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize)
+        black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize, env=spec)
     policy = labelled(lambda obs: (ctx.run(obs)["action"], {}), black_box, black_box.action_map(space))
     with Progress("episodes", total=episodes, enabled=show_progress) as bar:
-        visited = run_episodes(spec, policy, seed=seed, episodes=episodes, keep_obs=False, progress=bar)
+        # explore as wrap's evaluation did, so the fresh figure is the recorded one's situation
+        epsilon = float((meta["metrics"].get("evaluation") or {}).get("epsilon", 0.0))
+        visited = run_episodes(spec, policy, seed=seed, episodes=episodes, keep_obs=False, progress=bar, epsilon=epsilon)
     expected = visited.extras["reference"]
     # The same statistic as the recorded one: fidelity where the bundle drives (wrap's evaluation episodes); a bundle
     # wrapped without evaluation records only fidelity on black-box states, the nearest it has.

@@ -28,6 +28,7 @@ from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.dagger import dagger
+from pwconvert.pipeline.diagnostics import data_warnings
 from pwconvert.pipeline.envs import can_render, make_env, spaces_of
 from pwconvert.pipeline.export import (
     ExportCheck,
@@ -36,7 +37,7 @@ from pwconvert.pipeline.export import (
     export_policy,
 )
 from pwconvert.pipeline.fidelity import on_policy
-from pwconvert.pipeline.load import check_against_env
+from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
@@ -53,10 +54,9 @@ CHECK_STATES = 3000
 """Held-out states the exported graph is compared with torch on (evenly spread over the held-out episodes)."""
 CALIBRATION_STATES = 5000
 """Held-out states the familiarity threshold is calibrated on."""
-FAMILIARITY_TARGET = 0.05
-"""Share of in-distribution states that may be flagged unfamiliar."""
-FAMILIARITY_QUANTILE = 0.025
-"""The threshold's quantile on the calibration states: under the target, since new episodes vary more."""
+CALIBRATION_SHARE = 0.5
+"""The threshold sits at this fraction of `evaluation.familiarity_target` as a quantile of the calibration states:
+under the target, since new episodes vary more than the held-out ones."""
 
 
 @dataclass
@@ -73,6 +73,8 @@ class WrapResult:
     """The process's peak resident memory when each stage ended (monotone: a peak so far)."""
     dagger: list[dict[str, Any]] = field(default_factory=list)
     """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
+    warnings: list[str] = field(default_factory=list)
+    """What the wrap warned about on stderr (repeated episodes, a split by blocks), as recorded in bundle.json."""
 
 
 class _Stages:
@@ -118,13 +120,15 @@ def wrap(
     check_manifest(manifest, observation, action_space)
 
     with stage("load"), status("loading the agent and checking the split", show_progress):
-        black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize)
+        black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize, env=manifest.env)
         split_diff = check_against_env(black_box, manifest, observation, action_space)
     actions = black_box.action_map(action_space)
 
     with stage("collect"):
         data = collect_black_box(black_box, manifest, actions, show_progress)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
+    warnings = data_warnings(data, splits)
+    warnings += batchnorm_warnings(black_box, manifest, data, actions)
 
     with stage("select"):
         prototypes = select_prototypes(manifest, data, splits.train, action_space, observation)
@@ -147,7 +151,7 @@ def wrap(
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
         session_options, latencies = tune_session_options(model.SerializeToString(), observation.shape)
-        familiarity = _calibrate_familiarity(probe, data, splits)
+        familiarity = _calibrate_familiarity(probe, data, splits, manifest.evaluation.familiarity_target)
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
@@ -156,7 +160,7 @@ def wrap(
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
-        export_check, evaluation, session_options, latencies, familiarity,
+        export_check, evaluation, session_options, latencies, familiarity, warnings,
     )
     with stage("bundle"):
         meta = bundle_meta(run)
@@ -191,7 +195,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings)
 
 
 def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
@@ -199,7 +203,7 @@ def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
     return rows if len(rows) <= limit else rows[np.linspace(0, len(rows) - 1, limit).astype(int)]
 
 
-def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Splits) -> dict[str, Any]:
+def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Splits, target: float) -> dict[str, Any]:
     """The familiarity threshold: a low quantile of the scores of the held-out states the black box visited.
 
     All held-out episodes (validation and test) calibrate it, at a quantile a little under the target rate so that
@@ -209,9 +213,9 @@ def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Split
     scores = familiarity_scores(probe.run(data.obs[rows])[1]["similarities"])
     return {
         "score": "mean similarity to the prototypes",
-        "threshold": float(np.quantile(scores, FAMILIARITY_QUANTILE)),
-        "target_rate": FAMILIARITY_TARGET,
-        "calibration_quantile": FAMILIARITY_QUANTILE,
+        "threshold": float(np.quantile(scores, CALIBRATION_SHARE * target)),
+        "target_rate": target,
+        "calibration_quantile": CALIBRATION_SHARE * target,
         "calibration_states": int(len(rows)),
         "calibration_episodes": int(len(np.unique(data.episode[rows]))),
     }
@@ -229,12 +233,13 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
 
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
         ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,
-                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
         theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes,
-                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False)
+                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
+        "epsilon": spec.epsilon,
         "pwnet": ours.return_stats(),
         "black_box": theirs.return_stats(),
         "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
