@@ -16,8 +16,8 @@ def _plain_metavars(params: list[Any]) -> None:
             param.metavar = ""
 
 
-class Command(TyperCommand):
-    """A command whose help reads `Usage: pwconvert wrap [OPTIONS] AGENT MANIFEST` and shows flags without `<bool>`."""
+class _PlainMetavars:
+    """Mixed into Typer's command and group classes: their parameters and --help get plain metavars."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -28,6 +28,10 @@ class Command(TyperCommand):
         if option is not None:
             _plain_metavars([option])
         return option
+
+
+class Command(_PlainMetavars, TyperCommand):
+    """A command whose help reads `Usage: pwconvert wrap [OPTIONS] AGENT MANIFEST` and shows flags without `<bool>`."""
 
     def collect_usage_pieces(self, ctx: Any) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -39,15 +43,5 @@ class Command(TyperCommand):
         return pieces
 
 
-class Group(TyperGroup):
+class Group(_PlainMetavars, TyperGroup):
     """The top-level `pwconvert`: --version and --help without `<bool>`."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        _plain_metavars(self.params)
-
-    def get_help_option(self, ctx: Any) -> Any:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            _plain_metavars([option])
-        return option
