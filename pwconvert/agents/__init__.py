@@ -15,6 +15,8 @@ from pwconvert.errors import AgentError, NoLinearHead
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.manifest.preprocess import Plan
 from pwconvert.manifest.preprocess import plan as _plan
+from pwconvert.runtime import OUTPUTS
+from pwconvert.runtime.integrity import BUNDLE_JSON
 from pwconvert.spaces import ObservationSpace
 
 __all__ = ["BlackBox", "LinearLayer", "SUPPORTED", "check_observation", "check_spaces", "detect_format", "load_black_box", "load_or_suggest"]
@@ -34,7 +36,7 @@ def detect_format(path: Path) -> str:
     """
     path = Path(path)
     if path.is_dir():
-        if (path / _BUNDLE_JSON).is_file():
+        if (path / BUNDLE_JSON).is_file():
             raise AgentError(f"{path}: this is a pwconvert bundle (a NAME.pwnet directory), not an agent. {_pass_the_source(path)}")
         raise AgentError(f"{path}: a directory, not an agent checkpoint file. {_EXPECTED}")
     if not path.is_file():
@@ -42,7 +44,7 @@ def detect_format(path: Path) -> str:
     probe = Probe.of(path)
     found = next((f.name for f in FORMATS if f.recognise(probe)), None)
     if found == "onnx" and _is_bundle_graph(probe.onnx):
-        bundle = path.parent if (path.parent / _BUNDLE_JSON).is_file() else None
+        bundle = path.parent if (path.parent / BUNDLE_JSON).is_file() else None
         where = f" (of the bundle {bundle})" if bundle is not None else ""
         raise AgentError(f"{path}: this is a pwconvert bundle's model.onnx{where}, not an agent. {_pass_the_source(bundle)}")
     if found is not None:
@@ -55,15 +57,13 @@ def detect_format(path: Path) -> str:
     raise AgentError(f"{path}: not a checkpoint pwconvert recognises (it starts with {shown}). {_EXPECTED}")
 
 
-_BUNDLE_JSON = "bundle.json"
-_BUNDLE_OUTPUTS = ["action", "action_values", "similarities"]
 
 
 def _is_bundle_graph(model: Any) -> bool:
     """A graph pwconvert exported: its metadata says so, or it has a bundle's three outputs."""
     if any(p.key == "pwconvert_bundle" for p in model.metadata_props):
         return True
-    return [o.name for o in model.graph.output] == _BUNDLE_OUTPUTS
+    return [o.name for o in model.graph.output] == list(OUTPUTS)
 
 
 def _pass_the_source(bundle: Path | None) -> str:
@@ -72,10 +72,10 @@ def _pass_the_source(bundle: Path | None) -> str:
     if bundle is None:
         return f"{advice} (the source_agent field of the bundle's bundle.json records which file)."
     try:
-        source = json.loads((bundle / _BUNDLE_JSON).read_text())["source_agent"]
-        return f"{advice}: {bundle / _BUNDLE_JSON} records source_agent.file '{source['file']}' ({source['format']}, sha256 {source['sha256'][:12]}...)."
+        source = json.loads((bundle / BUNDLE_JSON).read_text())["source_agent"]
+        return f"{advice}: {bundle / BUNDLE_JSON} records source_agent.file '{source['file']}' ({source['format']}, sha256 {source['sha256'][:12]}...)."
     except (OSError, ValueError, KeyError, TypeError):
-        return f"{advice} (the source_agent field of {bundle / _BUNDLE_JSON} records which file)."
+        return f"{advice} (the source_agent field of {bundle / BUNDLE_JSON} records which file)."
 
 
 def looks_like_manifest(path: Path) -> bool:
