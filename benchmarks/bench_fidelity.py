@@ -13,6 +13,7 @@ box's on the same seeds. Then training time with 1 and 2 torch threads, idle and
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -117,7 +118,7 @@ def _threads(data) -> dict:
     """Seconds of the default fit with 1 and 2 torch threads, idle and beside one busy process (median of repeats)."""
     from dataclasses import replace
 
-    result = {}
+    result = {"load_average_before": os.getloadavg()[0]}
     for load in ("idle", "one busy process"):
         busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
         try:
@@ -184,7 +185,9 @@ def report(r: dict) -> str:
         path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])
         lines.append(f"- {name}: {path}")
     t = r["threads"]
-    lines += ["", f"## Training threads ({t['case']}, default fit, median of {THREAD_REPEATS})", "", "| machine | 1 thread | 2 threads |", "|---|---|---|"]
+    lines += ["", f"## Training threads ({t['case']}, default fit, median of {THREAD_REPEATS})", "",
+              f"'idle' means no process started by the benchmark; the machine's 1-minute load average before it was {t['load_average_before']:.2f}.", "",
+              "| machine | 1 thread | 2 threads |", "|---|---|---|"]
     for load in ("idle", "one busy process"):
         lines.append(f"| {load} | {t[f'{load}, 1 thread']:.2f} s | {t[f'{load}, 2 threads']:.2f} s |")
     lines.append("")

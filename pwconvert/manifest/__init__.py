@@ -184,7 +184,7 @@ class TrainingConfig:
     """Width of each projection head's space (the paper's reference code: 50; 16 for CartPole)."""
     epochs: int | None = None
     """A fixed number of epochs (the best one on validation is kept); None: train until validation stops improving."""
-    patience: int = 15
+    patience: int = 8
     """Without a fixed `epochs`: stop after this many epochs in which the validation loss did not improve by 0.1%."""
     max_steps: int = 20_000
     """Budget of optimizer steps per fit, whatever the stopping rule."""
@@ -193,7 +193,7 @@ class TrainingConfig:
     batch_size: int = 512
     lr: float = 0.02
     """Adam learning rate."""
-    lr_decay: float = 0.95
+    lr_decay: float = 0.9
     """Exponential learning-rate decay per epoch."""
     eps: float = 1e-5
     """Similarity epsilon: the maximum similarity is log(1/eps)."""
