@@ -71,7 +71,7 @@ def _collect(name: str, agent: Path):
     data = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=manifest.data.seed, steps=STEPS.get(name, DEFAULT_STEPS),
                         num_envs=manifest.data.num_envs)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
-    prototypes = select_prototypes(manifest, data, splits.train, space, observation)
+    prototypes = select_prototypes(manifest, data, splits.train, space, observation, black_box.q_values)
     weights = np.zeros((space.size, len(prototypes)), np.float32)
     for j, proto in enumerate(prototypes):
         weights[proto.action, j] = proto.spec.weight

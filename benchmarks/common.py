@@ -96,7 +96,7 @@ def example_data(name: str, agent: str, manifest_path: Path | None = None, agent
     actions = black_box.action_map(space)
     data = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=manifest.data.seed, episodes=manifest.data.episodes, num_envs=manifest.data.num_envs)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
-    prototypes = select_prototypes(manifest, data, splits.train, space, observation)
+    prototypes = select_prototypes(manifest, data, splits.train, space, observation, black_box.q_values)
     weights = np.zeros((space.size, len(prototypes)), np.float32)
     for j, proto in enumerate(prototypes):
         weights[proto.action, j] = proto.spec.weight

@@ -48,7 +48,7 @@ def _describe(error: jsonschema.ValidationError) -> str:
     if error.validator == "oneOf" and where.endswith(".state"):
         return (
             f"{where}: {_show(error.instance)} is not a prototype state; use one of "
-            "{select: class_mean}, {select: random}, {index: N}, {file: state.npy}, {ideal: [a1, a2, ...]}"
+            "{select: confident}, {select: class_mean}, {select: random}, {index: N}, {file: state.npy}, {ideal: [a1, a2, ...]}"
         )
     if error.validator == "enum":
         choices = ", ".join(json.dumps(v) for v in error.validator_value)

@@ -132,7 +132,7 @@ def test_init_writes_a_manifest_that_wraps_unchanged(example: str, tmp_path: Pat
     made = runner.invoke(app, ["init", str(agent), "--env", env_id, "-o", str(manifest)])
     assert made.exit_code == 0, made.output
     text = manifest.read_text()
-    assert "class_mean" in text and ("push left" in text if example == "cartpole" else "fire main engine" in text)
+    assert "select: confident" in text and ("push left" in text if example == "cartpole" else "fire main engine" in text)
     from pwconvert.pipeline.wrap import wrap
 
     result = wrap(agent, manifest, tmp_path / "out")

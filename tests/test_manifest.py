@@ -74,7 +74,7 @@ def test_wrong_type_names_the_field(tmp_path: Path) -> None:
 def test_bad_state_lists_the_choices(tmp_path: Path) -> None:
     data = _example()
     data["actions"][1]["prototypes"][0]["state"] = {"select": "median"}
-    with pytest.raises(ManifestError, match=r"actions\[1\]\.prototypes\[0\]\.state: .* use one of \{select: class_mean\}"):
+    with pytest.raises(ManifestError, match=r"actions\[1\]\.prototypes\[0\]\.state: .* use one of \{select: confident\}, \{select: class_mean\}"):
         load_manifest(_write(tmp_path, yaml.safe_dump(data)))
 
 

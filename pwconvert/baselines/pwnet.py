@@ -14,7 +14,7 @@ from pwconvert.pipeline.train import train_pwnet
 
 
 def _train(setting: Setting, manifest: Manifest, seed: int) -> Policy:
-    chosen = select_prototypes(manifest, setting.data, setting.splits.train, setting.actions.space, setting.observation)
+    chosen = select_prototypes(manifest, setting.data, setting.splits.train, setting.actions.space, setting.observation, setting.black_box.q_values)
     prototype_latents = setting.black_box.latents(np.stack([p.state for p in chosen]))
     activations = () if setting.actions.space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
     config = replace(manifest.training, seed=seed)

@@ -1,7 +1,7 @@
 """`pwconvert init`: a starter manifest that `wrap` accepts as it is, for a person to rename and refine.
 
-Discrete actions get one `class_mean` prototype each; each continuous action dimension gets a +1 and a -1
-prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
+Discrete actions get one `confident` prototype each (a typical, sure, distinct state: what people read best); each
+continuous action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
 bound), with the matching signs in W'. Action and feature names come from the environment where it has them
 (`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
 """
@@ -77,7 +77,7 @@ def starter_manifest(
     entries = []
     if space.discrete:
         for name in _unique(actions):
-            entries.append({"name": name, "prototypes": [{"name": f"typical '{name}' state", "weight": 1.0, "state": {"select": "class_mean"}}]})
+            entries.append({"name": name, "prototypes": [{"name": f"typical '{name}' state", "weight": 1.0, "state": {"select": "confident"}}]})
     else:
         squashed = black_box.squash == "tanh" or (np.all(space.low == -1) and np.all(space.high == 1))
         rest = np.clip(np.zeros(space.size), space.low, space.high)  # the other dimensions stay neutral
@@ -114,6 +114,7 @@ def starter_manifest(
            "# by its own statistics, as a module left in train mode at batch size 1); `pwconvert inspect --env` compares them.\n"
            if black_box.other_batchnorm is not None else "")
         + "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
-        "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: class_mean}.\n"
+        "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: confident}\n"
+        "# (the default: typical, sure and distinct states), {select: class_mean} (the paper's choice).\n"
     )
     return header + yaml.safe_dump(manifest, sort_keys=False, allow_unicode=True, width=120)

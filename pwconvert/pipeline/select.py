@@ -15,7 +15,7 @@ from pwconvert.errors import ManifestError
 from pwconvert.manifest import Manifest, PrototypeSpec
 from pwconvert.manifest.preprocess import plan
 from pwconvert.pipeline.collect import Trajectories
-from pwconvert.pipeline.selectors import SELECTORS, Candidates, NoCandidate
+from pwconvert.pipeline.selectors import SELECTORS, Candidates, Chosen, NoCandidate
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
 
@@ -76,9 +76,11 @@ def load_state_file(path: Path | None, observation: ObservationSpace, where: str
 
 
 def select_prototypes(
-    manifest: Manifest, data: Trajectories, train_rows: np.ndarray, action_space: ActionSpace, observation: ObservationSpace
+    manifest: Manifest, data: Trajectories, train_rows: np.ndarray, action_space: ActionSpace, observation: ObservationSpace,
+    q_values: bool = False,
 ) -> list[PrototypeChoice]:
-    """One state per prototype, in bundle order (by action, then as listed)."""
+    """One state per prototype, in bundle order (by action, then as listed); `q_values`: the black box's outputs are
+    action values (selectors that weigh its confidence use value margins)."""
     outputs = data.extras["outputs"]
     taken: set[int] = set()
     chosen: list[PrototypeChoice] = []
@@ -100,7 +102,8 @@ def select_prototypes(
                 behaviour = _softmax(outputs[free]) if action_space.discrete else data.actions[free]
                 row = int(free[np.argmin(np.sum((behaviour - target) ** 2, axis=1))])
             else:
-                candidates = Candidates(data, free, train_rows, action, action_space, (manifest.training.seed, position))
+                earlier = tuple(Chosen(p.row, p.action, p.state) for p in chosen)
+                candidates = Candidates(data, free, train_rows, action, action_space, (manifest.training.seed, position), earlier, q_values)
                 try:
                     row = SELECTORS[state.selector].choose(candidates)
                 except NoCandidate as exc:

@@ -13,11 +13,34 @@ from dataclasses import dataclass
 import numpy as np
 
 from pwconvert.pipeline.collect import Trajectories
+from pwconvert.pipeline.scores import (
+    DISTINCT_SHARE,
+    MIN_STEP_GAP,
+    margins,
+    nearest_distance,
+    step_gaps,
+    typical_distance,
+    typicality,
+)
 from pwconvert.spaces import ActionSpace
+
+CONFIDENT_SHARE = 0.2
+"""`confident` chooses among the action's states where the black box is surest: this top share by margin."""
+FALLBACK_STATES = 2000
+"""Where no sure state is far enough from the other actions' prototypes, this many of the surest are searched."""
 
 
 class NoCandidate(Exception):
     """The selector finds no state it may choose; the message says why (the caller adds where and the fix)."""
+
+
+@dataclass(frozen=True)
+class Chosen:
+    """A prototype chosen before this one: the row it came from (None for a file) and its state."""
+
+    row: int | None
+    action: int
+    state: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -32,6 +55,10 @@ class Candidates:
     action_space: ActionSpace
     seed: tuple[int, int]
     """(training seed, the prototype's position in the bundle): for seeded choices."""
+    chosen: tuple[Chosen, ...] = ()
+    """The prototypes chosen before this one, in bundle order."""
+    q_values: bool = False
+    """Whether the black box's outputs are action values (its confidence is then a value margin)."""
 
 
 @dataclass(frozen=True)
@@ -50,12 +77,47 @@ def class_mean(c: Candidates) -> int:
     return int(own[np.argmin(np.sum((latents[own] - mean) ** 2, axis=1))])
 
 
+def confident(c: Candidates) -> int:
+    """A clear example of the action: typical, confident, distinct, as the paper's user study asks of prototypes.
+
+    Among the action's free training states in the top CONFIDENT_SHARE by the black box's margin, the densest in
+    latent space (most like the action's other states) that is at least DISTINCT_SHARE of the typical distance
+    between visited states from every other action's prototype, and at least MIN_STEP_GAP steps from any prototype
+    of the same episode. Where no sure state is that far, the most distinct of the surest is taken (wrap warns).
+    """
+    data, chose = c.data, c.data.actions - c.action_space.start
+    own = c.rows[chose[c.rows] == c.action]
+    if len(own) == 0:
+        raise NoCandidate(f"the black box never chose this action in {len(c.train_rows)} training states")
+    earlier = np.array([p.row for p in c.chosen if p.row is not None], np.int64)
+    own = own[step_gaps(data, own, earlier) >= MIN_STEP_GAP]
+    if len(own) == 0:
+        raise NoCandidate(f"every state where the black box chose this action is within {MIN_STEP_GAP - 1} steps of an earlier prototype")
+    outputs = data.extras["outputs"]
+    own_train = c.train_rows[chose[c.train_rows] == c.action]
+    threshold = np.quantile(margins(outputs[own_train], c.action, c.q_values), 1 - CONFIDENT_SHARE)
+    sure = margins(outputs[own], c.action, c.q_values)
+    others = [p.state for p in c.chosen if p.action != c.action]
+    others_states = np.stack(others) if others else np.empty((0, *np.shape(data.obs[own[0]])), np.float32)
+    far = DISTINCT_SHARE * typical_distance(data, c.train_rows, c.seed[0])
+    confident_rows = own[sure >= threshold]
+    order = confident_rows[np.argsort(-typicality(data.extras["latents"], confident_rows, own_train, c.seed[0]), kind="stable")]
+    for start in range(0, len(order), 256):
+        chunk = order[start:start + 256]
+        ok = np.flatnonzero(nearest_distance(data.obs[chunk], others_states) >= far)
+        if len(ok):
+            return int(chunk[ok[0]])
+    surest = own[np.argsort(-sure, kind="stable")[:FALLBACK_STATES]]
+    return int(surest[np.argmax(nearest_distance(data.obs[surest], others_states))])
+
+
 def random_state(c: Candidates) -> int:
     """A seeded draw from the free training states (for sensitivity studies, as in the paper's section 5.2)."""
     return int(np.random.default_rng(list(c.seed)).choice(c.rows))
 
 
 SELECTORS: dict[str, Selector] = {
+    "confident": Selector(confident, discrete_only=True),
     "class_mean": Selector(class_mean, discrete_only=True),
     "random": Selector(random_state),
 }

@@ -131,7 +131,7 @@ def wrap(
     warnings += batchnorm_warnings(black_box, manifest, data, actions)
 
     with stage("select"):
-        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation)
+        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation, black_box.q_values)
         prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
     weights = np.zeros((action_space.size, len(prototypes)), np.float32)  # W' (M, P)
     for j, proto in enumerate(prototypes):
