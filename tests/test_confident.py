@@ -100,7 +100,7 @@ def test_prototypes_of_different_actions_are_far_apart_in_observation_space(tmp_
     data = _trajectories(obs, latents, outputs)
     first, second = select_prototypes(_manifest(tmp_path), data, np.arange(400), DISCRETE, OBS)
     assert first.row in twins
-    far = scores.DISTINCT_SHARE * scores.typical_distance(data, np.arange(400))
+    far = scores.DISTINCT_SHARE * scores.typical_distance(data.obs, np.arange(400))
     assert np.linalg.norm(second.state - first.state) >= far
     assert scores.percentile(scores.margins(outputs[data.actions == 1], 1, False), scores.margins(outputs[[second.row]], 1, False))[0] >= 1 - CONFIDENT_SHARE
 
@@ -122,3 +122,43 @@ def test_value_based_agents_are_ranked_by_their_value_margin(tmp_path: Path) -> 
     as_values = select_prototypes(manifest, data, np.arange(200), space, OBS, q_values=True)[0]
     as_policy = select_prototypes(manifest, data, np.arange(200), space, OBS, q_values=False)[0]
     assert as_values.row < 100 <= as_policy.row
+
+
+def _index_manifest(tmp_path: Path, rows: tuple[int, int]) -> object:
+    data = yaml.safe_load(EXAMPLE_MANIFEST.read_text())
+    for action, row in zip(data["actions"], rows):
+        action["prototypes"] = [{"name": f"{action['name']} at {row}", "weight": 1.0, "state": {"index": row}}]
+    path = tmp_path / "manifest.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_manifest(path)
+
+
+def _clarity(data: Trajectories, chosen: list) -> list[dict]:
+    from pwconvert.pipeline.diagnostics import prototype_clarity
+
+    rows = [p.row for p in chosen]
+    return prototype_clarity(chosen, data, data.extras["outputs"][rows], data.extras["latents"][rows], True, 0, False)
+
+
+def test_neighbouring_and_look_alike_prototypes_are_warned_about(tmp_path: Path) -> None:
+    obs, latents, outputs = _random()
+    outputs[10], outputs[11] = [5.0, -5.0], [-5.0, 5.0]  # sure of their own actions: only the pair is at fault
+    obs[11], latents[11] = obs[10] + 1e-3, latents[10] + 1e-3
+    data = _trajectories(obs, latents, outputs)
+    near = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 11)), data, np.arange(400), DISCRETE, OBS))
+    for entry in near:
+        text = " ".join(entry["warnings"])
+        assert "1 step apart in one episode" in text
+        assert "near-identical in observation space" in text and "near-identical in latent space" in text
+        assert entry["confidence_percentile"] == 1.0 and "unsure" not in text
+    apart = _clarity(data, select_prototypes(_manifest(tmp_path), data, np.arange(400), DISCRETE, OBS))
+    assert [e["warnings"] for e in apart] == [[], []]
+
+
+def test_a_prototype_where_the_black_box_is_unsure_or_disagrees_is_warned_about(tmp_path: Path) -> None:
+    obs, latents, outputs = _random()
+    outputs[10], outputs[200] = [0.01, 0.0], [5.0, -5.0]  # row 10: barely action 0; row 200: action 0, given to action 1
+    data = _trajectories(obs, latents, outputs)
+    unsure, wrong = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 200)), data, np.arange(400), DISCRETE, OBS))
+    assert unsure["confidence_percentile"] < scores.UNSURE_SHARE and "the black box is unsure there" in unsure["warnings"][0]
+    assert "chooses action 0 there, not the action it stands for" in wrong["warnings"][0]

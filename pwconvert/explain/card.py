@@ -65,13 +65,15 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
         "The same, with fidelity and reward, as one page: [report.html](report.html).",
         "",
-        "| # | action | prototype | W' | how chosen |",
-        "|---|---|---|---|---|",
+        "| # | action | prototype | W' | how chosen | black box's confidence there |",
+        "|---|---|---|---|---|---|",
     ]
     for i, proto in enumerate(meta["prototypes"]):
         action = meta["actions"][proto["action"]]["name"]
-        lines.append(f"| {i} | {action} | {proto['name']} | {proto['weight']:+g} | `{describe_selection(proto)}` |")
+        lines.append(f"| {i} | {action} | {proto['name']} | {proto['weight']:+g} | `{describe_selection(proto)}` | {confidence_text(proto)} |")
     lines.append("")
+    cautions = list(dict.fromkeys(w for proto in meta["prototypes"] for w in proto.get("warnings") or ()))
+    lines += [*(f"- **warning**: {w}" for w in cautions), *([""] if cautions else [])]
     for i, proto in enumerate(meta["prototypes"]):
         action = meta["actions"][proto["action"]]["name"]
         lines += [f"### {i}. {proto['name']} → {action} (W' {proto['weight']:+g})", "", f"![{proto['name']}]({proto['image']})", ""]
@@ -143,6 +145,12 @@ def exploration_text(meta: dict[str, Any]) -> str:
     if "distinct_episodes" in data:
         parts.append(f"{data['distinct_episodes']} distinct episodes")
     return "".join(f"; {p}" for p in parts)
+
+
+def confidence_text(proto: dict[str, Any]) -> str:
+    """`surer than 91% of its action's states`: where the prototype stands among the states of its action."""
+    rank = proto.get("confidence_percentile")
+    return "-" if rank is None else f"at least as sure as in {100 * rank:.0f}% of the states where it chose this action"
 
 
 def describe_selection(proto: dict[str, Any]) -> str:

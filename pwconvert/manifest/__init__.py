@@ -168,6 +168,8 @@ class PrototypeSpec:
     weight: float
     """W'[i, j]: how strongly (and with which sign) this prototype's similarity drives its action."""
     state: StateChoice
+    sha256: str | None = None
+    """The pinned state's sha256 (as bundle.json records it): a re-wrap that lands elsewhere fails unless re-pinned."""
 
 
 @dataclass(frozen=True)
@@ -350,7 +352,7 @@ def _parse_action(raw: dict[str, Any], base: Path) -> ActionSpec:
         name=raw["name"],
         activation=raw.get("activation"),
         prototypes=tuple(
-            PrototypeSpec(name=p["name"], weight=float(p["weight"]), state=_parse_state(p["state"], base))
+            PrototypeSpec(name=p["name"], weight=float(p["weight"]), state=_parse_state(p["state"], base), sha256=p.get("sha256"))
             for p in raw["prototypes"]
         ),
     )

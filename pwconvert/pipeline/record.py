@@ -24,7 +24,7 @@ from pwconvert.pipeline.dagger import DaggerResult
 from pwconvert.pipeline.export import EXPORT_ATOL, EXPORT_RTOL, ExportCheck, LatentProbe, torch_outputs
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import slug
-from pwconvert.pipeline.select import PrototypeChoice
+from pwconvert.pipeline.select import PrototypeChoice, state_sha256
 from pwconvert.pipeline.train import Splits, TrainResult
 from pwconvert.runtime.integrity import MODEL
 from pwconvert.spaces import ActionSpace, ObservationSpace
@@ -58,7 +58,9 @@ class WrapRun:
     latencies: dict[str, float]
     familiarity: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
-    """What the wrap warned about the data (pipeline.diagnostics)."""
+    """What the wrap warned about the data and the pins (pipeline.diagnostics, pipeline.select)."""
+    clarity: list[dict[str, Any]] = field(default_factory=list)
+    """Per prototype: the black box's confidence percentile there and its warnings (diagnostics.prototype_clarity)."""
 
 
 def graph_metadata(manifest: Manifest, prototypes: list[PrototypeChoice], action_space: ActionSpace, obs_shape: tuple[int, ...]) -> dict[str, Any]:
@@ -122,6 +124,8 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             "dataset_index": row,
             "episode": None if row is None else int(data.episode[row]),
             "step": None if row is None else int(data.step[row]),
+            "sha256": state_sha256(proto.state),
+            **(run.clarity[j] if run.clarity else {}),
         })
     eps = manifest.training.eps
     return {

@@ -13,6 +13,8 @@ import numpy as np
 
 from pwconvert.pipeline.collect import Trajectories
 
+UNSURE_SHARE = 0.25
+"""wrap warns when the black box's confidence at a prototype is in the bottom share of the action's visited states."""
 MIN_STEP_GAP = 6
 """Two prototypes from one episode must be at least this many steps apart (within 5 steps they show one moment)."""
 DISTINCT_SHARE = 0.5
@@ -78,14 +80,15 @@ def flat(obs: np.ndarray) -> np.ndarray:
     return obs.reshape(len(obs), -1).astype(np.float64)
 
 
-def typical_distance(data: Trajectories, rows: np.ndarray, seed: int = 0) -> float:
-    """The median observation distance between random pairs of `rows`: the scale 'near-identical' is judged on."""
+def typical_distance(values: np.ndarray, rows: np.ndarray, seed: int = 0) -> float:
+    """The median distance between random pairs of `rows` of `values` (observations, or latents): the scale that
+    'near-identical' is judged on."""
     rng = np.random.default_rng(seed)
     a, b = rng.choice(rows, PAIRS), rng.choice(rows, PAIRS)
     keep = a != b
     if not keep.any():
         return 0.0
-    return float(np.median(np.linalg.norm(flat(data.obs[a[keep]]) - flat(data.obs[b[keep]]), axis=1)))
+    return float(np.median(np.linalg.norm(flat(values[a[keep]]) - flat(values[b[keep]]), axis=1)))
 
 
 def step_gaps(data: Trajectories, rows: np.ndarray, others: np.ndarray) -> np.ndarray:

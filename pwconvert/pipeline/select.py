@@ -6,6 +6,7 @@ pick the same state twice, so every prototype is a distinct real state the black
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,6 +112,42 @@ def select_prototypes(
         taken.add(row)
         chosen.append(PrototypeChoice(spec, action, data.obs[row].copy(), row))
     return chosen
+
+
+def state_sha256(state: np.ndarray) -> str:
+    """What pins a prototype: the sha256 of its state as float32 C-order bytes (the same for a uint8 frame and its floats)."""
+    return hashlib.sha256(np.ascontiguousarray(state, dtype="<f4").tobytes()).hexdigest()
+
+
+class PinMismatch(ManifestError):
+    """A pinned prototype's choice landed on another state than the one its name was written for."""
+
+
+def check_pins(manifest: Manifest, chosen: list[PrototypeChoice], data: Trajectories, repin: bool) -> list[str]:
+    """Fail where a prototype's `sha256` pin differs from its chosen state; with `repin`, return a note per change instead.
+
+    Automatic and `index` choices are positional: new data or another agent moves them, and the human-written name
+    would then describe a state nobody looked at.
+    """
+    notes = []
+    for proto in chosen:
+        pin, got = proto.spec.sha256, state_sha256(proto.state)
+        if pin is None or pin == got:
+            continue
+        where = _where(manifest, proto.action, list(manifest.actions[proto.action].prototypes).index(proto.spec))
+        now = "" if proto.row is None else f" (row {proto.row}: episode {int(data.episode[proto.row])}, step {int(data.step[proto.row])})"
+        choice = "{" + ", ".join(f"{k}: {v}" for k, v in proto.spec.state.describe().items()) + "}"
+        if repin:
+            notes.append(f"{where} ('{proto.spec.name}') re-pinned: its state changed{now}; set its sha256 to {got} once its name fits the new picture.")
+            continue
+        raise PinMismatch(
+            f"{where}.sha256: prototype '{proto.spec.name}' is pinned to state {pin[:12]}..., but {choice} now "
+            f"chooses another state{now}, sha256 {got[:12]}... (the collected data, the agent or the selection changed), so its name "
+            "may no longer describe it. To keep the pinned state, give it as {file: ...} (the previous bundle's prototypes/*.npy); "
+            "to accept the new one, look at its picture, rename the prototype if needed and wrap again with --repin, then "
+            f"set sha256 to {got}."
+        )
+    return notes
 
 
 def _softmax(x: np.ndarray) -> np.ndarray:

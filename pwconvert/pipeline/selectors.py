@@ -99,7 +99,7 @@ def confident(c: Candidates) -> int:
     sure = margins(outputs[own], c.action, c.q_values)
     others = [p.state for p in c.chosen if p.action != c.action]
     others_states = np.stack(others) if others else np.empty((0, *np.shape(data.obs[own[0]])), np.float32)
-    far = DISTINCT_SHARE * typical_distance(data, c.train_rows, c.seed[0])
+    far = DISTINCT_SHARE * typical_distance(data.obs, c.train_rows, c.seed[0])
     confident_rows = own[sure >= threshold]
     order = confident_rows[np.argsort(-typicality(data.extras["latents"], confident_rows, own_train, c.seed[0]), kind="stable")]
     for start in range(0, len(order), 256):

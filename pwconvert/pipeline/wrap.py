@@ -28,7 +28,7 @@ from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.dagger import dagger
-from pwconvert.pipeline.diagnostics import data_warnings
+from pwconvert.pipeline.diagnostics import data_warnings, prototype_clarity, tell
 from pwconvert.pipeline.envs import can_render, make_env, spaces_of
 from pwconvert.pipeline.export import (
     ExportCheck,
@@ -41,7 +41,7 @@ from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
-from pwconvert.pipeline.select import check_manifest, select_prototypes
+from pwconvert.pipeline.select import check_manifest, check_pins, select_prototypes
 from pwconvert.pipeline.sources import collect_black_box
 from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
 from pwconvert.pipeline.validate import Report, validate_bundle
@@ -74,7 +74,8 @@ class WrapResult:
     dagger: list[dict[str, Any]] = field(default_factory=list)
     """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
     warnings: list[str] = field(default_factory=list)
-    """What the wrap warned about on stderr (repeated episodes, a split by blocks), as recorded in bundle.json."""
+    """What the wrap warned about on stderr (repeated episodes, a split by blocks, re-pinned and unclear prototypes),
+    as recorded in bundle.json."""
 
 
 class _Stages:
@@ -103,10 +104,12 @@ def wrap(
     show_progress: bool = False,
     vecnormalize: str | Path | None = None,
     force: bool = False,
+    repin: bool = False,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
 
-    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
+    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one;
+    a prototype whose manifest `sha256` pin differs from its chosen state fails the wrap unless `repin`.
     """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
@@ -132,7 +135,13 @@ def wrap(
 
     with stage("select"):
         prototypes = select_prototypes(manifest, data, splits.train, action_space, observation, black_box.q_values)
-        prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
+        pins = check_pins(manifest, prototypes, data, repin)
+        states = np.stack([p.state for p in prototypes])
+        prototype_latents = black_box.latents(states)
+        clarity = prototype_clarity(prototypes, data, black_box.outputs(states), prototype_latents, action_space.discrete, action_space.start, black_box.q_values)
+    said = list(dict.fromkeys(w for c in clarity for w in c["warnings"]))  # a pair's warning is kept with both prototypes
+    tell(pins + said)
+    warnings += pins
     weights = np.zeros((action_space.size, len(prototypes)), np.float32)  # W' (M, P)
     for j, proto in enumerate(prototypes):
         weights[proto.action, j] = proto.spec.weight
@@ -160,7 +169,7 @@ def wrap(
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
-        export_check, evaluation, session_options, latencies, familiarity, warnings,
+        export_check, evaluation, session_options, latencies, familiarity, warnings, clarity,
     )
     with stage("bundle"):
         meta = bundle_meta(run)
@@ -195,7 +204,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings + said)
 
 
 def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
