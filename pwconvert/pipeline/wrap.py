@@ -74,8 +74,10 @@ class WrapResult:
     dagger: list[dict[str, Any]] = field(default_factory=list)
     """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
     warnings: list[str] = field(default_factory=list)
-    """What the wrap warned about on stderr (repeated episodes, a split by blocks, re-pinned and unclear prototypes),
-    as recorded in bundle.json."""
+    """What the wrap warned about on stderr (repeated episodes, a split by blocks, re-pinned prototypes), as recorded
+    in bundle.json's data.warnings."""
+    prototype_warnings: list[str] = field(default_factory=list)
+    """Prototypes a person may misread (look-alikes, an unsure black box), as recorded with each prototype."""
 
 
 class _Stages:
@@ -204,7 +206,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings + said)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings, said)
 
 
 def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
