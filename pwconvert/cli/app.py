@@ -266,18 +266,22 @@ def init(
     factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module (looked up beside -o's file, else here).")] = None,
     factory_kwargs: Annotated[str | None, typer.Option(help="The factory's keyword arguments as a JSON object, e.g. '{\"h\": 84, \"w\": 84}'.")] = None,
     agent_output: Annotated[int | None, typer.Option("--output-index", min=0, help="For a forward returning a tuple: the element the action comes from (agent.output).")] = None,
+    propose: Annotated[int, typer.Option("--propose", min=0, metavar="K", help="Collect data and propose K pinned candidate states per action, drawn in a candidate sheet (-o's name with .candidates.png, else candidates.png).")] = 0,
 ) -> None:
     """Write a starter manifest: actions named from the environment, one prototype per action (or +/- per dimension)."""
     from pwconvert.manifest.starter import starter_manifest
 
     kwargs = _json_object(factory_kwargs, "--factory-kwargs")
     base_dir = output.resolve().parent if output is not None else None
-    text = _run(lambda: starter_manifest(agent, env, trust_checkpoint, factory=factory, factory_kwargs=kwargs, base_dir=base_dir, output=agent_output))
+    sheet = output.with_suffix(".candidates.png") if output is not None else Path("candidates.png")
+    text = _run(lambda: starter_manifest(agent, env, trust_checkpoint, factory=factory, factory_kwargs=kwargs, base_dir=base_dir, output=agent_output,
+                                         propose=propose, sheet=sheet))
     if output is None:
         sys.stdout.write(text)  # verbatim: a console would wrap long lines
         return
     output.write_text(text)
-    err.print(f"wrote {output}; edit the names, then run: pwconvert wrap {agent} {output}", highlight=False)
+    drawn = f" and the candidate sheet {sheet}" if propose else ""
+    err.print(f"wrote {output}{drawn}; edit the names, then run: pwconvert wrap {agent} {output}", highlight=False)
 
 
 def _json_object(text: str | None, option: str) -> dict[str, Any] | None:

@@ -32,6 +32,19 @@ def thumbnail(image: Image.Image, width: int) -> Image.Image:
     return image.convert("RGB").resize((width, height), Image.LANCZOS)
 
 
+def wrap_text(draw: ImageDraw.ImageDraw, text: str, font, width: int, lines: int = 3) -> list[str]:
+    """`text` broken at spaces into at most `lines` lines of `width` pixels (the last shortened if it must be)."""
+    out: list[str] = []
+    for word in text.split():
+        if out and draw.textlength(f"{out[-1]} {word}", font=font) <= width:
+            out[-1] = f"{out[-1]} {word}"
+        else:
+            out.append(word)
+    if len(out) > lines:
+        out = [*out[:lines - 1], " ".join(out[lines - 1:])]
+    return [_fit(draw, line, font, width) for line in out]
+
+
 def _fit(draw: ImageDraw.ImageDraw, text: str, font, width: int) -> str:
     """`text`, shortened with an ellipsis to fit `width` pixels."""
     if draw.textlength(text, font=font) <= width:
@@ -41,12 +54,18 @@ def _fit(draw: ImageDraw.ImageDraw, text: str, font, width: int) -> str:
     return text + "..."
 
 
-def prototype_sheet(title: str, actions: Sequence[str], prototypes: Sequence[tuple[int, str, float, Image.Image]]) -> Image.Image:
-    """One row per action; per prototype its picture, its name and W' (prototypes are (action, name, weight, image))."""
-    label_width, gap, caption = 180, 16, 44
-    cards = [(action, name, weight, thumbnail(image, CARD_WIDTH)) for action, name, weight, image in prototypes]
+def prototype_sheet(title: str, actions: Sequence[str], prototypes: Sequence[tuple[int, str, float | str, Image.Image]]) -> Image.Image:
+    """One row per action; per prototype its picture, its name (wrapped, not cut) and W' or a caption of its own
+    (prototypes are (action, name, weight or caption, image))."""
+    label_width, gap, line = 180, 16, 18
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    cards = [(action, wrap_text(probe, name, _font(14), CARD_WIDTH), note, thumbnail(image, CARD_WIDTH)) for action, name, note, image in prototypes]
     rows = [[card for card in cards if card[0] == i] for i in range(len(actions))]
-    row_heights = [max((thumb.height for *_, thumb in row), default=40) + caption for row in rows]
+
+    def caption(note: float | str) -> list[str]:
+        return [f"W' {note:+g}"] if not isinstance(note, str) else wrap_text(probe, note, _font(13), CARD_WIDTH)
+
+    row_heights = [max((thumb.height + line * (len(name) + len(caption(note))) + 8 for _, name, note, thumb in row), default=40) for row in rows]
     width = label_width + max(len(row) for row in rows) * (CARD_WIDTH + gap) + gap
     height = 50 + sum(h + gap for h in row_heights)
     sheet = Image.new("RGB", (width, height), "white")
@@ -57,10 +76,16 @@ def prototype_sheet(title: str, actions: Sequence[str], prototypes: Sequence[tup
         draw.line([(gap, y - gap // 2), (width - gap, y - gap // 2)], fill="#dddddd")
         draw.text((gap, y + 4), _fit(draw, action, _font(16), label_width - 2 * gap), fill=INK, font=_font(16))
         x = label_width
-        for _, name, weight, thumb in row:
+        for _, name, note, thumb in row:
             sheet.paste(thumb, (x, y))
-            draw.text((x, y + thumb.height + 4), _fit(draw, name, _font(14), CARD_WIDTH), fill=INK, font=_font(14))
-            draw.text((x, y + thumb.height + 22), f"W' {weight:+g}", fill=POSITIVE if weight >= 0 else NEGATIVE, font=_font(13))
+            text_y = y + thumb.height + 4
+            for text in name:
+                draw.text((x, text_y), text, fill=INK, font=_font(14))
+                text_y += line
+            colour = MUTED if isinstance(note, str) else POSITIVE if note >= 0 else NEGATIVE
+            for text in caption(note):
+                draw.text((x, text_y), text, fill=colour, font=_font(13))
+                text_y += line
             x += CARD_WIDTH + gap
         y += row_height + gap
     return sheet

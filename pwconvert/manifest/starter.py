@@ -14,6 +14,7 @@ import numpy as np
 import yaml
 
 from pwconvert.agents import load_or_suggest
+from pwconvert.errors import ManifestError
 from pwconvert.manifest import AgentSpec, EnvSpec, default_name, parse_manifest
 from pwconvert.pipeline.envs import make_env, spaces_of
 
@@ -43,6 +44,22 @@ def _names(env: object, env_id: str, count: int, features: int) -> tuple[list[st
     return actions, labels
 
 
+def _proposed(parsed, black_box, count: int, sheet: Path, entries: list[dict]) -> str:
+    """Pin each action's best candidate as its prototype; the header lines listing every candidate to swap in."""
+    from pwconvert.manifest.propose import candidate_sheet, propose
+
+    proposal = propose(parsed, black_box, count)
+    candidate_sheet(parsed, proposal).save(sheet)
+    lines = [f"# Candidate prototypes, drawn in {sheet} with their scores: each prototype below is candidate #1; to use\n"
+             "# another, copy its state and sha256 over (the sha256 pins the state: a wrap on other data fails instead of\n"
+             "# quietly showing another state under your name).\n"]
+    for entry, per in zip(entries, proposal.candidates):
+        entry["prototypes"][0].update(state={"index": per[0].row}, sha256=per[0].sha256)
+        lines.append(f"#   {entry['name']}:\n")
+        lines += [f"#     #{k + 1} state: {c.state()}, sha256: {c.sha256}\n#        {c.summary()}\n" for k, c in enumerate(per)]
+    return "".join(lines)
+
+
 def _shown(latent: str | dict | None) -> str:
     """'features', or element N of the forward's tuple output, for the starter's header."""
     return f"element {latent['output']} of the forward's output" if isinstance(latent, dict) else f"'{latent}'"
@@ -60,12 +77,13 @@ def _unique(names: list[str]) -> list[str]:
 
 def starter_manifest(
     agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None, factory: str | None = None, factory_kwargs: dict | None = None,
-    base_dir: Path | None = None, output: int | None = None,
+    base_dir: Path | None = None, output: int | None = None, propose: int = 0, sheet: Path | None = None,
 ) -> str:
     """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent.
 
     A state dict needs `factory` ('package.module:function', looked up in `base_dir`, else the current directory,
-    where the manifest should then be written) and, if it takes any, `factory_kwargs`.
+    where the manifest should then be written) and, if it takes any, `factory_kwargs`. With `propose` K, the data is
+    collected and K pinned candidates per action are drawn into `sheet` (manifest.propose) and listed in the header.
     """
     env_spec = EnvSpec(env_id, kwargs or {})
     env = make_env(env_spec)
@@ -105,7 +123,12 @@ def starter_manifest(
         "data": {"episodes": 30, "seed": 0},
         "actions": entries,
     }
-    parse_manifest(manifest, Path("manifest.yaml"))  # what init writes, wrap must accept
+    parsed = parse_manifest(manifest, Path("manifest.yaml"))  # what init writes, wrap must accept
+    proposed = ""
+    if propose:
+        if not space.discrete:
+            raise ManifestError(f"init --propose: {env_id} has continuous actions; candidates are proposed for discrete actions only (the starter's +1/-1 `ideal` prototypes apply). Leave out --propose.")
+        proposed = _proposed(parsed, black_box, propose, sheet or Path("candidates.png"), entries)
     header = (
         f"# Starter pwconvert manifest for {agent.name} on {env_id}, written by `pwconvert init`.\n"
         + (f"# The agent's output is not one final linear layer: z is taken from {_shown(suggested)}, what every path to\n"
@@ -116,5 +139,6 @@ def starter_manifest(
         + "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
         "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: confident}\n"
         "# (the default: typical, sure and distinct states), {select: class_mean} (the paper's choice).\n"
+        + proposed
     )
     return header + yaml.safe_dump(manifest, sort_keys=False, allow_unicode=True, width=120)

@@ -1,0 +1,49 @@
+"""`pwconvert init --propose K`: pinned candidate prototypes per action and the sheet to choose them from."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+from conftest import EXAMPLE_AGENT
+from PIL import Image
+from typer.testing import CliRunner
+
+from pwconvert.cli.app import app
+from pwconvert.manifest import load_manifest
+from pwconvert.pipeline import scores
+from pwconvert.pipeline.select import state_sha256
+
+runner = CliRunner()
+
+
+def test_propose_writes_pinned_distinct_candidates_and_their_sheet(tmp_path: Path) -> None:
+    from pwconvert.agents import load_black_box
+    from pwconvert.pipeline.envs import make_env, spaces_of
+    from pwconvert.pipeline.sources import collect_black_box
+
+    path = tmp_path / "m.yaml"
+    made = runner.invoke(app, ["init", str(EXAMPLE_AGENT), "--env", "CartPole-v1", "--propose", "2", "-o", str(path)])
+    assert made.exit_code == 0, made.output
+    sheet = Image.open(tmp_path / "m.candidates.png")
+    assert sheet.width >= 2 * 240 and sheet.height >= 2 * 200  # two actions by two candidates
+    text = path.read_text()
+    listed = re.findall(r"#\d state: \{index: (\d+)\}, sha256: ([0-9a-f]{64})", text)
+    assert len(listed) == 4
+    manifest = load_manifest(path)
+    pinned = [(p.state.index, p.sha256) for a in manifest.actions for p in a.prototypes]
+    assert pinned == [(int(listed[0][0]), listed[0][1]), (int(listed[2][0]), listed[2][1])]  # candidate #1 of each
+
+    observation, space = spaces_of(make_env(manifest.env), manifest.env)
+    black_box = load_black_box(EXAMPLE_AGENT, manifest.agent, observation)
+    data = collect_black_box(black_box, manifest, black_box.action_map(space), show_progress=False)  # what wrap collects
+    rows = [int(row) for row, _ in listed]
+    assert [state_sha256(data.obs[row]) for row in rows] == [sha for _, sha in listed]
+    assert [int(data.actions[row]) for row in rows] == [0, 0, 1, 1]
+    far = scores.DISTINCT_SHARE * scores.typical_distance(data.obs, np.arange(len(data)))
+    states = data.obs[rows]
+    assert min(np.linalg.norm(states[i] - states[j]) for i in range(4) for j in range(i)) >= far  # all four differ
+    for i in range(4):
+        for j in range(i):
+            assert data.episode[rows[i]] != data.episode[rows[j]] or abs(int(data.step[rows[i]]) - int(data.step[rows[j]])) >= scores.MIN_STEP_GAP
