@@ -9,7 +9,7 @@ prototype, the others as comments to swap in. A re-wrap on other data then fails
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from PIL import Image
@@ -105,18 +105,19 @@ def _space(manifest: Manifest):
 
 def candidate_sheet(manifest: Manifest, proposal: Proposal) -> Image.Image:
     """One row per action, one card per candidate: its picture and its scores."""
-    from pwconvert.explain.pictures import prototype_sheet
-    from pwconvert.explain.views import prototype_image
+    from pwconvert.explain.pictures import CARD_WIDTH, prototype_sheet
+    from pwconvert.explain.views import agent_input, chart_scale, prototype_picture, prototype_scene
     from pwconvert.pipeline.envs import can_render, make_env
 
     data = proposal.data
     env = make_env(manifest.env)
     renders = can_render(env)
     env.close()
+    protos = [(k, c, PrototypeChoice(replace(manifest.actions[c.action].prototypes[0], name=f"candidate #{k + 1}"), c.action, data.obs[c.row], c.row))
+              for per in proposal.candidates for k, c in enumerate(per)]
+    scale = chart_scale([agent_input(manifest.env, p.state) for _, _, p in protos])  # one scale for every chart of the sheet
     cards = []
-    for per in proposal.candidates:
-        for k, c in enumerate(per):
-            action = manifest.actions[c.action]
-            proto = PrototypeChoice(action.prototypes[0], c.action, data.obs[c.row], c.row)
-            cards.append((c.action, f"#{k + 1} {c.state()}", c.summary(), prototype_image(proto, manifest, data, renders, action.name)))
+    for k, c, proto in protos:
+        picture = prototype_picture(proto, manifest, prototype_scene(proto, manifest, data, renders), manifest.actions[c.action].name, CARD_WIDTH, scale)
+        cards.append((c.action, f"#{k + 1} {c.state()}", c.summary(), picture))
     return prototype_sheet(f"{manifest.name}: candidate prototypes (pick one per action, then name it)", [a.name for a in manifest.actions], cards)

@@ -27,7 +27,8 @@ from pwconvert.spaces import ActionSpace
 CONFIDENT_SHARE = 0.2
 """`confident` chooses among the action's states where the black box is surest: this top share by margin."""
 FALLBACK_STATES = 2000
-"""Where no sure state is far enough from the other actions' prototypes, this many of the surest are searched."""
+"""Where no sure state is far enough from the other actions' prototypes, the most distinct of this many of the
+surest is taken."""
 
 
 class NoCandidate(Exception):
@@ -83,7 +84,7 @@ def confident(c: Candidates) -> int:
     Among the action's free training states in the top CONFIDENT_SHARE by the black box's margin, the densest in
     latent space (most like the action's other states) that is at least DISTINCT_SHARE of the typical distance
     between visited states from every other action's prototype, and at least MIN_STEP_GAP steps from any prototype
-    of the same episode. Where no sure state is that far, the most distinct of the surest is taken (wrap warns).
+    of the same episode. Where no sure state is that far, the most distinct sure state is taken (wrap warns).
     """
     data, chose = c.data, c.data.actions - c.action_space.start
     own = c.rows[chose[c.rows] == c.action]
@@ -107,7 +108,8 @@ def confident(c: Candidates) -> int:
         ok = np.flatnonzero(nearest_distance(data.obs[chunk], others_states) >= far)
         if len(ok):
             return int(chunk[ok[0]])
-    surest = own[np.argsort(-sure, kind="stable")[:FALLBACK_STATES]]
+    pool = confident_rows if len(confident_rows) else own
+    surest = pool[np.argsort(-margins(outputs[pool], c.action, c.q_values), kind="stable")[:FALLBACK_STATES]]
     return int(surest[np.argmax(nearest_distance(data.obs[surest], others_states))])
 
 
