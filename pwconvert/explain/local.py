@@ -13,7 +13,7 @@ import numpy as np
 
 from pwconvert.errors import BundleError
 from pwconvert.explain.pictures import episode_frame, explanation_picture, max_similarity_of
-from pwconvert.explain.views import agent_input, observation_view
+from pwconvert.explain.views import agent_input, chart_scale, observation_view
 from pwconvert.manifest import EnvSpec
 from pwconvert.runtime import Bundle, Explanation
 
@@ -45,7 +45,9 @@ def explain_state(bundle_path: Path, obs_path: Path, out: Path) -> Explanation:
     obs = load_observation(obs_path, bundle)
     why = bundle.explain(obs)
     labels = bundle.meta["env"].get("observation_labels") or None
-    view = observation_view(agent_input(EnvSpec.from_json(bundle.meta["env"]), obs), f"the state ({obs_path.name})", labels)
+    env = EnvSpec.from_json(bundle.meta["env"])
+    scale = chart_scale([agent_input(env, np.load(p.state, allow_pickle=False)) for p in why.prototypes])  # the prototypes' charts' scale
+    view = observation_view(agent_input(env, obs), f"the state ({obs_path.name})", labels, scale=scale)
     out.parent.mkdir(parents=True, exist_ok=True)
     explanation_picture(why, view, max_similarity_of(bundle.meta["model"]["similarity_eps"])).save(out, format="PNG")
     return why

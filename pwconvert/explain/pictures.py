@@ -92,50 +92,61 @@ def prototype_sheet(title: str, actions: Sequence[str], prototypes: Sequence[tup
 
 
 def similarity_bars(why: Explanation, width: int, max_similarity: float, highlight: Sequence[Prototype] = ()) -> Image.Image:
-    """One bar per prototype: its similarity (length) and the sign of its contribution W' * sim (colour)."""
-    row, left, right = 22, int(width * 0.45), 110
-    image = Image.new("RGB", (width, row * len(why.prototypes) + 8), "white")
-    draw = ImageDraw.Draw(image)
+    """One bar per prototype: its similarity (length, one scale for all: the largest possible similarity) and the sign
+    of its contribution W' * sim (colour); names wrap onto a second line rather than being cut."""
+    left, right, line = int(width * 0.45), 110, 17
     font = _font(13)
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    labels = [wrap_text(probe, f"{p.name} -> {p.action_name}", font, left - 10, lines=2) for p in why.prototypes]
+    rows = [line * len(label) + 6 for label in labels]
+    image = Image.new("RGB", (width, sum(rows) + 8), "white")
+    draw = ImageDraw.Draw(image)
     span = width - left - right
     chosen = {p.index for p in highlight}
-    for proto in why.prototypes:
-        y = 4 + proto.index * row
+    y = 4
+    for proto, label, row in zip(why.prototypes, labels, rows):
         sim, contribution = float(why.similarities[proto.index]), float(why.contributions[proto.index])
-        label = _fit(draw, f"{proto.name} -> {proto.action_name}", font, left - 10)
-        draw.text((6, y + 3), label, fill=INK if proto.index in chosen else MUTED, font=font)
+        for k, text in enumerate(label):
+            draw.text((6, y + 3 + line * k), text, fill=INK if proto.index in chosen else MUTED, font=font)
         length = max(1, round(span * min(sim, max_similarity) / max_similarity))
-        draw.rectangle([left, y + 3, left + length, y + row - 4], fill=POSITIVE if contribution >= 0 else NEGATIVE, outline=INK if proto.index in chosen else None)
+        draw.rectangle([left, y + 3, left + length, y + min(row, 22) - 4], fill=POSITIVE if contribution >= 0 else NEGATIVE, outline=INK if proto.index in chosen else None)
         draw.text((left + span + 8, y + 3), f"{sim:5.2f}  ({contribution:+.2f})", fill=INK, font=font)
+        y += row
     return image
 
 
 def explanation_picture(why: Explanation, state_view: Image.Image, max_similarity: float, top: int = 3) -> Image.Image:
-    """The state beside its most similar prototypes (with their similarities), and the bars of every prototype."""
+    """The state beside its most similar prototypes (with their similarities), and the bars of every prototype.
+
+    Pictures are shown at their own size, two to a row, so that chart labels stay readable; `state_view` should be
+    drawn at the scale of the prototypes' charts (views.chart_scale), so that bars compare across the picture.
+    """
     gap = 16
     nearest = sorted(why.prototypes, key=lambda p: -float(why.similarities[p.index]))[:top]
-    cards = [(thumbnail(Image.open(p.image), CARD_WIDTH), p) for p in nearest]
-    view = thumbnail(state_view, CARD_WIDTH + 60)
-    top_height = max([view.height, *(c.height for c, _ in cards)]) + 50
-    width = max(view.width + len(cards) * (CARD_WIDTH + gap) + 3 * gap, 720)
+    tiles = [(state_view.convert("RGB"), ["this state"], INK)]
+    tiles += [(Image.open(p.image).convert("RGB"), [p.name, f"similarity {float(why.similarities[p.index]):.2f}"], MUTED) for p in nearest]
+    column = max(tile.width for tile, _, _ in tiles)
+    grid = [tiles[k:k + 2] for k in range(0, len(tiles), 2)]
+    heights = [max(tile.height for tile, _, _ in row) + 50 for row in grid]
+    width = max(2 * column + 3 * gap, 720)
     bars = similarity_bars(why, width - 2 * gap, max_similarity, why.deciding)
     header = 64 if why.unfamiliar else 44
-    picture = Image.new("RGB", (width, header + top_height + bars.height + gap), "white")
+    picture = Image.new("RGB", (width, header + sum(heights) + bars.height + gap), "white")
     draw = ImageDraw.Draw(picture)
     deciding = ", ".join(f"'{p.name}'" for p in why.deciding)
     draw.text((gap, 12), _fit(draw, f"action: {why.action_name}  -  decided by {deciding}", _font(18), width - 2 * gap), fill=INK, font=_font(18))
     if why.unfamiliar:
         draw.text((gap, 38), f"unfamiliar state: familiarity {why.familiarity:.2f} is below the calibrated threshold", fill=NEGATIVE, font=_font(15))
     y = header
-    picture.paste(view, (gap, y))
-    draw.text((gap, y + view.height + 4), "this state", fill=INK, font=_font(14))
-    x = gap + view.width + 2 * gap
-    for card, proto in cards:
-        picture.paste(card, (x, y))
-        draw.text((x, y + card.height + 4), _fit(draw, proto.name, _font(14), CARD_WIDTH), fill=INK, font=_font(14))
-        draw.text((x, y + card.height + 22), f"similarity {float(why.similarities[proto.index]):.2f}", fill=MUTED, font=_font(13))
-        x += CARD_WIDTH + gap
-    picture.paste(bars, (gap, header + top_height))
+    for row, height in zip(grid, heights):
+        for k, (tile, (name, *rest), colour) in enumerate(row):
+            x = gap + k * (column + gap)
+            picture.paste(tile, (x, y))
+            draw.text((x, y + tile.height + 4), _fit(draw, name, _font(14), column), fill=INK, font=_font(14))
+            for text in rest:
+                draw.text((x, y + tile.height + 22), text, fill=colour, font=_font(13))
+        y += height
+    picture.paste(bars, (gap, y))
     return picture
 
 

@@ -20,8 +20,8 @@ _STYLE = """
 body { font: 15px/1.45 system-ui, sans-serif; color: #222; margin: 2rem auto; max-width: 1100px; padding: 0 1rem; }
 h1 { font-size: 1.6rem; margin-bottom: .2rem; } h2 { font-size: 1.2rem; margin-top: 2rem; border-bottom: 1px solid #ddd; }
 .muted { color: #666; } table { border-collapse: collapse; } td, th { padding: .3rem .8rem; border-bottom: 1px solid #eee; text-align: left; }
-.cards { display: flex; flex-wrap: wrap; gap: 1rem; } .card { width: 260px; border: 1px solid #ddd; border-radius: 6px; padding: .5rem; }
-.card img { width: 100%; } .sheet { max-width: 100%; border: 1px solid #ddd; } .pos { color: #1f77b4; } .neg { color: #d62728; }
+.cards { display: flex; flex-wrap: wrap; gap: 1rem; } .card { max-width: 100%; border: 1px solid #ddd; border-radius: 6px; padding: .5rem; }
+.card img { max-width: 100%; display: block; } .sheet { max-width: 100%; border: 1px solid #ddd; } .pos { color: #1f77b4; } .neg { color: #d62728; }
 code { background: #f4f4f4; padding: 0 .25rem; }
 """
 

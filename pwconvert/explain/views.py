@@ -1,4 +1,8 @@
-"""The pictures a person sees of a state: the rendered scene above the agent's own view of it."""
+"""The pictures a person sees of a state: the rendered scene above the agent's own view of it.
+
+Charts are drawn at the size they are shown (labels of 13 px, wrapped rather than cut), and every chart of one
+picture takes one scale (`chart_scale` of the bundle's prototypes), so bars compare across charts.
+"""
 
 from __future__ import annotations
 
@@ -6,27 +10,45 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from pwconvert.errors import ManifestError
+from pwconvert.explain.pictures import wrap_text
 from pwconvert.manifest import EnvSpec, Manifest
 from pwconvert.pipeline.collect import Trajectories, replay_frame
 from pwconvert.pipeline.select import PrototypeChoice
 from pwconvert.spaces import ObservationSpace
 
+CHART_WIDTH = 640
+"""Width of a prototype's picture in the bundle (the sheet draws its own at its card width)."""
+LABEL_PX = 13
+"""Chart text, at the size the chart is shown: readable (the sheet and report once shrank 14 px labels to 5 px)."""
+LINE_PX = 17
 
-def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool, action_name: str) -> Image.Image:
+
+def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool, action_name: str, scale: float | None = None) -> Image.Image:
     """What a person sees: the scene (the user's image or the rendered frame) above the agent's own view of it."""
-    title = f"{proto.spec.name}  ({action_name}, W' {proto.spec.weight:+g})"
-    view = observation_view(agent_input(manifest.env, proto.state), title, list(manifest.env.observation_labels) or None)
-    scene = None
+    return prototype_picture(proto, manifest, prototype_scene(proto, manifest, data, renders), action_name, scale=scale)
+
+
+def prototype_scene(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool) -> Image.Image | None:
+    """The user's image of the prototype, else the environment's frame replayed at its row, else None."""
     if proto.spec.state.image is not None:
         try:
-            scene = Image.open(proto.spec.state.image).convert("RGB")
+            return Image.open(proto.spec.state.image).convert("RGB")
         except OSError as exc:
             raise ManifestError(f"{manifest.path}: prototype '{proto.spec.name}' image {proto.spec.state.image} cannot be read ({exc}).") from exc
-    elif renders and proto.row is not None:
+    if renders and proto.row is not None:
         frame = _rendered(manifest, data, proto.row)
-        scene = Image.fromarray(frame) if frame is not None else None
+        return Image.fromarray(frame) if frame is not None else None
+    return None
+
+
+def prototype_picture(proto: PrototypeChoice, manifest: Manifest, scene: Image.Image | None, action_name: str, width: int | None = None, scale: float | None = None) -> Image.Image:
+    """`scene` above the agent's view of the prototype; with `width`, both at most that wide (charts drawn at it)."""
+    title = f"{proto.spec.name}  ({action_name}, W' {proto.spec.weight:+g})"
+    view = observation_view(agent_input(manifest.env, proto.state), title, list(manifest.env.observation_labels) or None, width, scale)
     if scene is None:
         return view
+    if width is not None and scene.width > width:
+        scene = scene.resize((width, max(1, round(scene.height * width / scene.width))), Image.LANCZOS)
     width = max(scene.width, view.width)
     sheet = Image.new("RGB", (width, scene.height + view.height), "white")
     sheet.paste(scene, ((width - scene.width) // 2, 0))
@@ -57,11 +79,23 @@ def _rendered(manifest: Manifest, data: Trajectories, row: int) -> np.ndarray | 
         return None
 
 
-def observation_view(state: np.ndarray, title: str, labels: list[str] | None = None) -> Image.Image:
+def chart_scale(states: list[np.ndarray]) -> float | None:
+    """One scale for the charts of these (agent-input) states: the largest |feature| among them (None: images)."""
+    vectors = [np.abs(np.asarray(s, np.float64)).max() for s in states if is_chart(s) and np.size(s)]
+    return (float(max(vectors)) or 1.0) if vectors else None
+
+
+def is_chart(state: np.ndarray) -> bool:
+    """Whether the state is drawn as a bar chart (a feature vector) rather than as a picture."""
+    return np.ndim(state) == 1 or np.size(state) <= 16
+
+
+def observation_view(state: np.ndarray, title: str, labels: list[str] | None = None, width: int | None = None, scale: float | None = None) -> Image.Image:
     """The agent's input: a labelled bar chart for a feature vector, the picture itself for image observations, and
-    a stack of frames (FrameStackObservation, channel-first stacks) as its frames side by side, oldest first."""
-    if state.ndim == 1 or state.size <= 16:
-        return state_chart(state, title, labels)
+    a stack of frames (FrameStackObservation, channel-first stacks) as its frames side by side, oldest first.
+    `width`: charts are drawn at it (default CHART_WIDTH), pictures shrunk to it (default: their own size)."""
+    if is_chart(state):
+        return state_chart(state, title, labels, width or CHART_WIDTH, scale)
     frames = _frames(np.asarray(state, dtype=np.float64))
     low, high = min(float(f.min()) for f in frames), max(float(f.max()) for f in frames)
     pictures = [Image.fromarray(((f - low) / (high - low or 1.0) * 255).astype(np.uint8)).convert("RGB") for f in frames]
@@ -71,8 +105,9 @@ def observation_view(state: np.ndarray, title: str, labels: list[str] | None = N
     for picture in pictures:
         strip.paste(picture, (x, 0))
         x += picture.width + gap
-    scale = max(1, 256 // max(strip.size))
-    return strip.resize((strip.width * scale, strip.height * scale), Image.NEAREST)
+    factor = max(1, 256 // max(strip.size))
+    strip = strip.resize((strip.width * factor, strip.height * factor), Image.NEAREST)
+    return strip if width is None or strip.width <= width else strip.resize((width, max(1, round(strip.height * width / strip.width))), Image.LANCZOS)
 
 
 def _frames(array: np.ndarray) -> list[np.ndarray]:
@@ -92,29 +127,43 @@ def _frames(array: np.ndarray) -> list[np.ndarray]:
     return [array.reshape(array.shape[0], -1)]  # anything else: rows of numbers, shown as a grey image
 
 
-def state_chart(state: np.ndarray, title: str, labels: list[str] | None = None) -> Image.Image:
-    """A horizontal bar chart of a state vector, one labelled bar per feature, readable without a legend."""
+def state_chart(state: np.ndarray, title: str, labels: list[str] | None = None, width: int = CHART_WIDTH, scale: float | None = None) -> Image.Image:
+    """A horizontal bar chart of a state vector, one labelled bar per feature, readable without a legend.
+
+    `scale`: the |value| a full bar stands for, shared by every chart of one picture (default: this state's largest);
+    a value beyond it is drawn to the edge with an arrow, its number printed as it is.
+    """
     values = np.asarray(state, dtype=np.float64).ravel()
     labels = labels or [f"obs[{i}]" for i in range(len(values))]
-    row_h = 22 if len(values) <= 32 else max(4, 700 // len(values))
-    font = ImageFont.load_default(size=min(14, row_h - 4) if row_h > 8 else 8)
-    title_font = ImageFont.load_default(size=16)
-    label_width = max((font.getlength(label) for label in labels), default=0.0) if row_h > 8 else 0.0
-    width, right, top = 640, 90, 40
-    left = int(label_width) + 24
-    height = top + row_h * len(values) + 20
+    readable = len(values) <= 32
+    font, title_font = ImageFont.load_default(size=LABEL_PX), ImageFont.load_default(size=LABEL_PX + 2)
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    column = int(0.4 * width)
+    lines = [wrap_text(probe, label, font, column - 14, lines=2) if readable else [] for label in labels]
+    label_width = max((max(probe.textlength(t, font=font) for t in ls) for ls in lines if ls), default=0.0)
+    titles = wrap_text(probe, title, title_font, width - 20, lines=3)
+    right, top = int(probe.textlength("+0.000", font=font)) + 14, 12 + LINE_PX * len(titles) + 6
+    rows = [LINE_PX * len(ls) + 6 for ls in lines] if readable else [max(4, 700 // len(values))] * len(values)
+    left = int(label_width) + 18
+    height = top + sum(rows) + 12
     image = Image.new("RGB", (width, height), "white")
     draw = ImageDraw.Draw(image)
-    draw.text((10, 10), title, fill="black", font=title_font)
-    scale = float(np.max(np.abs(values))) or 1.0
-    zero = left + (width - left - right) // 2
+    for k, text in enumerate(titles):
+        draw.text((10, 8 + LINE_PX * k), text, fill="black", font=title_font)
+    scale = scale or float(np.max(np.abs(values))) or 1.0
     half = (width - left - right) // 2
-    draw.line([(zero, top - 4), (zero, height - 16)], fill="#888888")
-    for i, (label, value) in enumerate(zip(labels, values)):
-        y = top + i * row_h
-        end = zero + int(round(half * value / scale))
+    zero = left + half
+    draw.line([(zero, top - 4), (zero, height - 8)], fill="#888888")
+    y = top
+    for label_lines, value, row_h in zip(lines, values, rows):
+        end = zero + int(round(half * float(np.clip(value / scale, -1.0, 1.0))))
         draw.rectangle([min(zero, end), y + 2, max(zero, end), y + row_h - 3], fill="#1f77b4" if value >= 0 else "#d62728")
-        if row_h > 8:
-            draw.text((10, y + 2), label, fill="black", font=font)
-            draw.text((width - right + 8, y + 2), f"{value:+.3f}", fill="black", font=font)
+        if abs(value) > scale:  # beyond the picture's scale: an arrow at the edge
+            tip = end + (6 if value > 0 else -6)
+            draw.polygon([(end, y + 2), (tip, y + row_h // 2), (end, y + row_h - 3)], fill="black")
+        for k, text in enumerate(label_lines):
+            draw.text((10, y + 3 + LINE_PX * k), text, fill="black", font=font)
+        if readable:
+            draw.text((width - right + 8, y + 3), f"{value:+.3f}", fill="black", font=font)
+        y += row_h
     return image

@@ -21,9 +21,9 @@ from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
 from pwconvert.errors import ValidationFailed
 from pwconvert.explain.card import render_model_card
-from pwconvert.explain.pictures import prototype_sheet
+from pwconvert.explain.pictures import CARD_WIDTH, prototype_sheet
 from pwconvert.explain.report import render_report
-from pwconvert.explain.views import prototype_image
+from pwconvert.explain.views import agent_input, chart_scale, prototype_picture, prototype_scene
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
@@ -175,14 +175,18 @@ def wrap(
     )
     with stage("bundle"):
         meta = bundle_meta(run)
+        scale = chart_scale([agent_input(manifest.env, p.state) for p in prototypes])  # one scale for every chart
+        scenes = [prototype_scene(proto, manifest, data, renders) for proto in prototypes]
+        names = [manifest.actions[proto.action].name for proto in prototypes]
         images = {
-            entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
-            for entry, proto in zip(meta["prototypes"], prototypes)
+            entry["image"]: prototype_picture(proto, manifest, scene, name, scale=scale)
+            for entry, proto, scene, name in zip(meta["prototypes"], prototypes, scenes, names)
         }
-        images[SHEET] = prototype_sheet(
+        images[SHEET] = prototype_sheet(  # drawn at the sheet's card size, not shrunk from the full pictures
             f"{manifest.name}: the prototypes behind each action",
             [a.name for a in manifest.actions],
-            [(proto.action, proto.spec.name, proto.spec.weight, images[entry["image"]]) for entry, proto in zip(meta["prototypes"], prototypes)],
+            [(proto.action, proto.spec.name, proto.spec.weight, prototype_picture(proto, manifest, scene, name, CARD_WIDTH, scale))
+             for proto, scene, name in zip(prototypes, scenes, names)],
         )
         contents = BundleContents(
             name=manifest.name,
