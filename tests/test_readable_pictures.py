@@ -65,3 +65,34 @@ def test_long_names_are_wrapped_not_cut() -> None:
 
     short, long = similarity_bars(why(["left", "right"]), 480, 11.5), similarity_bars(why([name, "right"]), 480, 11.5)
     assert long.height > short.height  # the long name took a second line
+
+
+def test_prototype_pictures_show_the_frames_before_and_after_from_one_replay(tmp_path) -> None:
+    import yaml
+    from conftest import EXAMPLE_MANIFEST
+
+    from pwconvert.explain.views import MOTION, prototype_image
+    from pwconvert.manifest import EnvSpec, load_manifest
+    from pwconvert.pipeline.collect import replay_frame, replay_frames, run_episodes
+    from pwconvert.pipeline.select import select_prototypes
+    from pwconvert.spaces import ActionSpace, ObservationSpace
+
+    spec = EnvSpec("CartPole-v1")
+    data = run_episodes(spec, lambda obs: ((obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64), {"latents": obs, "outputs": obs[:, 2:4]}), seed=0, episodes=2, num_envs=2)
+    row = int(np.flatnonzero((data.episode == 1) & (data.step == 4))[0])
+    frames = replay_frames(spec, data, row, (-6, -3, 0, 3))
+    assert sorted(frames) == [-3, 0, 3]  # 6 steps before step 4 is outside the episode
+    for k, frame in frames.items():
+        np.testing.assert_array_equal(frame, replay_frame(spec, data, row + k))
+    raw = yaml.safe_load(EXAMPLE_MANIFEST.read_text())
+    raw["actions"][0]["prototypes"] = [{"name": "here", "weight": 1.0, "state": {"index": row}}]
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(raw))
+    manifest = load_manifest(tmp_path / "m.yaml")
+    obs = ObservationSpace((4,), np.full(4, -np.inf, np.float32), np.full(4, np.inf, np.float32))
+    proto = select_prototypes(manifest, data, np.arange(len(data)), ActionSpace("discrete", 2), obs)[0]
+    still = replay_frame(spec, data, row)
+    picture = prototype_image(proto, manifest, data, renders=True, action_name="push left")
+    assert len(MOTION) > 1 and picture.height > still.shape[0] + state_chart(proto.state, "t", LABELS).height  # a strip below the frame
+    left = (picture.width - still.shape[1]) // 2  # centred above the wider chart
+    top = np.asarray(picture)[: still.shape[0], left: left + still.shape[1]]
+    np.testing.assert_array_equal(top, still)  # the state's own frame first

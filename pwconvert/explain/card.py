@@ -65,7 +65,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
         "The same, with fidelity and reward, as one page: [report.html](report.html).",
         "",
-        "| # | action | prototype | W' | how chosen | black box's confidence there |",
+        "| # | action | prototype | W' | how chosen | black box's confidence there (percentile among its action's states) |",
         "|---|---|---|---|---|---|",
     ]
     for i, proto in enumerate(meta["prototypes"]):
@@ -148,9 +148,9 @@ def exploration_text(meta: dict[str, Any]) -> str:
 
 
 def confidence_text(proto: dict[str, Any]) -> str:
-    """`surer than 91% of its action's states`: where the prototype stands among the states of its action."""
+    """`91`: the share of the action's visited states where the black box was at most as sure as at the prototype."""
     rank = proto.get("confidence_percentile")
-    return "-" if rank is None else f"at least as sure as in {100 * rank:.0f}% of the states where it chose this action"
+    return "-" if rank is None else f"{100 * rank:.0f}"
 
 
 def describe_selection(proto: dict[str, Any]) -> str:

@@ -12,7 +12,7 @@ from PIL import Image, ImageDraw, ImageFont
 from pwconvert.errors import ManifestError
 from pwconvert.explain.pictures import wrap_text
 from pwconvert.manifest import EnvSpec, Manifest
-from pwconvert.pipeline.collect import Trajectories, replay_frame
+from pwconvert.pipeline.collect import Trajectories, replay_frames
 from pwconvert.pipeline.select import PrototypeChoice
 from pwconvert.spaces import ObservationSpace
 
@@ -21,6 +21,8 @@ CHART_WIDTH = 640
 LABEL_PX = 13
 """Chart text, at the size the chart is shown: readable (the sheet and report once shrank 14 px labels to 5 px)."""
 LINE_PX = 17
+MOTION = (-6, -3, 0, 3, 6)
+"""Steps around a prototype's state whose frames its picture shows (0: the state itself, drawn large)."""
 
 
 def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool, action_name: str, scale: float | None = None) -> Image.Image:
@@ -28,27 +30,28 @@ def prototype_image(proto: PrototypeChoice, manifest: Manifest, data: Trajectori
     return prototype_picture(proto, manifest, prototype_scene(proto, manifest, data, renders), action_name, scale=scale)
 
 
-def prototype_scene(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool) -> Image.Image | None:
-    """The user's image of the prototype, else the environment's frame replayed at its row, else None."""
+def prototype_scene(proto: PrototypeChoice, manifest: Manifest, data: Trajectories, renders: bool) -> dict[int, Image.Image] | None:
+    """The user's image of the prototype ({0: image}), else the environment's frames replayed around its row, else None."""
     if proto.spec.state.image is not None:
         try:
-            return Image.open(proto.spec.state.image).convert("RGB")
+            return {0: Image.open(proto.spec.state.image).convert("RGB")}
         except OSError as exc:
             raise ManifestError(f"{manifest.path}: prototype '{proto.spec.name}' image {proto.spec.state.image} cannot be read ({exc}).") from exc
     if renders and proto.row is not None:
-        frame = _rendered(manifest, data, proto.row)
-        return Image.fromarray(frame) if frame is not None else None
+        return _rendered(manifest, data, proto.row)
     return None
 
 
-def prototype_picture(proto: PrototypeChoice, manifest: Manifest, scene: Image.Image | None, action_name: str, width: int | None = None, scale: float | None = None) -> Image.Image:
-    """`scene` above the agent's view of the prototype; with `width`, both at most that wide (charts drawn at it)."""
+def prototype_picture(
+    proto: PrototypeChoice, manifest: Manifest, frames: dict[int, Image.Image] | None, action_name: str, width: int | None = None, scale: float | None = None
+) -> Image.Image:
+    """The scene (`frames`, from prototype_scene) above the agent's view of the prototype; with `width`, both at most
+    that wide, drawn at that size."""
     title = f"{proto.spec.name}  ({action_name}, W' {proto.spec.weight:+g})"
     view = observation_view(agent_input(manifest.env, proto.state), title, list(manifest.env.observation_labels) or None, width, scale)
-    if scene is None:
+    if frames is None:
         return view
-    if width is not None and scene.width > width:
-        scene = scene.resize((width, max(1, round(scene.height * width / scene.width))), Image.LANCZOS)
+    scene = scene_picture(frames, width)
     width = max(scene.width, view.width)
     sheet = Image.new("RGB", (width, scene.height + view.height), "white")
     sheet.paste(scene, ((width - scene.width) // 2, 0))
@@ -69,14 +72,42 @@ def agent_input(env: EnvSpec, state: np.ndarray) -> np.ndarray:
     return agent_view(found, state) if found is not None else state
 
 
-def _rendered(manifest: Manifest, data: Trajectories, row: int) -> np.ndarray | None:
-    """The environment's frame at `row`, or None where rendering needs a package that is missing."""
+def _rendered(manifest: Manifest, data: Trajectories, row: int) -> dict[int, Image.Image] | None:
+    """The environment's frames MOTION steps around `row` (0: the state itself), or None where the replay diverges
+    or rendering needs a package that is missing."""
     from gymnasium.error import DependencyNotInstalled
 
     try:
-        return replay_frame(manifest.env, data, row)
+        frames = replay_frames(manifest.env, data, row, MOTION)
     except (DependencyNotInstalled, ImportError):
         return None
+    return {k: Image.fromarray(f).convert("RGB") for k, f in frames.items()} if frames and 0 in frames else None
+
+
+def scene_picture(frames: dict[int, Image.Image], width: int | None = None) -> Image.Image:
+    """The state's frame (at most `width` wide), above the frames before and after it (one still frame does not show
+    which way things move), each labelled with its step offset."""
+    scene = frames[0]
+    if width is not None and scene.width > width:
+        scene = scene.resize((width, max(1, round(scene.height * width / scene.width))), Image.LANCZOS)
+    around = [k for k in sorted(frames) if k != 0]
+    if not around:
+        return scene
+    gap, font = 6, ImageFont.load_default(size=LABEL_PX)
+    tile = (scene.width - gap * (len(around) - 1)) // len(around)
+    height = max(1, round(frames[0].height * tile / frames[0].width))
+    caption = wrap_text(ImageDraw.Draw(scene), "steps before (-) and after (+) this state, from its replayed episode", font, scene.width)
+    picture = Image.new("RGB", (scene.width, scene.height + height + LINE_PX * (1 + len(caption)) + 12), "white")
+    picture.paste(scene, (0, 0))
+    draw = ImageDraw.Draw(picture)
+    for i, k in enumerate(around):
+        x = i * (tile + gap)
+        picture.paste(frames[k].resize((tile, height), Image.LANCZOS), (x, scene.height + 4))
+        draw.rectangle([x, scene.height + 4, x + tile - 1, scene.height + 3 + height], outline="#bbbbbb")
+        draw.text((x, scene.height + height + 6), f"{k:+d}", fill="black", font=font)
+    for j, text in enumerate(caption):
+        draw.text((0, scene.height + height + 6 + LINE_PX * (j + 1)), text, fill="#666666", font=font)
+    return picture
 
 
 def chart_scale(states: list[np.ndarray]) -> float | None:
