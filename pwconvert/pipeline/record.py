@@ -125,7 +125,7 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             "episode": None if row is None else int(data.episode[row]),
             "step": None if row is None else int(data.step[row]),
             "sha256": state_sha256(proto.state),
-            **(run.clarity[j] if run.clarity else {}),
+            **run.clarity[j],  # confidence_percentile, warnings
         })
     eps = manifest.training.eps
     return {
