@@ -21,14 +21,14 @@ from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
 from pwconvert.errors import ValidationFailed
 from pwconvert.explain.card import render_model_card
-from pwconvert.explain.pictures import prototype_sheet
+from pwconvert.explain.pictures import CARD_WIDTH, prototype_sheet
 from pwconvert.explain.report import render_report
-from pwconvert.explain.views import prototype_image
+from pwconvert.explain.views import agent_input, chart_scale, prototype_picture, prototype_scene
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.dagger import dagger
-from pwconvert.pipeline.diagnostics import data_warnings
+from pwconvert.pipeline.diagnostics import data_warnings, prototype_clarity, tell
 from pwconvert.pipeline.envs import can_render, make_env, spaces_of
 from pwconvert.pipeline.export import (
     ExportCheck,
@@ -41,7 +41,7 @@ from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
-from pwconvert.pipeline.select import check_manifest, select_prototypes
+from pwconvert.pipeline.select import check_manifest, check_pins, select_prototypes
 from pwconvert.pipeline.sources import collect_black_box
 from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
 from pwconvert.pipeline.validate import Report, validate_bundle
@@ -74,7 +74,10 @@ class WrapResult:
     dagger: list[dict[str, Any]] = field(default_factory=list)
     """On-policy fidelity of the first fit and of each DAgger round's wrapper."""
     warnings: list[str] = field(default_factory=list)
-    """What the wrap warned about on stderr (repeated episodes, a split by blocks), as recorded in bundle.json."""
+    """What the wrap warned about on stderr (repeated episodes, a split by blocks, re-pinned prototypes), as recorded
+    in bundle.json's data.warnings."""
+    prototype_warnings: list[str] = field(default_factory=list)
+    """Prototypes a person may misread (look-alikes, an unsure black box), as recorded with each prototype."""
 
 
 class _Stages:
@@ -103,10 +106,12 @@ def wrap(
     show_progress: bool = False,
     vecnormalize: str | Path | None = None,
     force: bool = False,
+    repin: bool = False,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
 
-    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
+    An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one;
+    a prototype whose manifest `sha256` pin differs from its chosen state fails the wrap unless `repin`.
     """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
@@ -131,8 +136,14 @@ def wrap(
     warnings += batchnorm_warnings(black_box, manifest, data, actions)
 
     with stage("select"):
-        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation)
-        prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
+        prototypes = select_prototypes(manifest, data, splits.train, action_space, observation, black_box.q_values)
+        pins = check_pins(manifest, prototypes, data, repin)
+        states = np.stack([p.state for p in prototypes])
+        prototype_latents = black_box.latents(states)
+        clarity = prototype_clarity(prototypes, data, black_box.outputs(states), prototype_latents, action_space.discrete, action_space.start, black_box.q_values)
+    said = list(dict.fromkeys(w for c in clarity for w in c["warnings"]))  # a pair's warning is kept with both prototypes
+    tell(pins + said)
+    warnings += pins
     weights = np.zeros((action_space.size, len(prototypes)), np.float32)  # W' (M, P)
     for j, proto in enumerate(prototypes):
         weights[proto.action, j] = proto.spec.weight
@@ -160,18 +171,22 @@ def wrap(
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
-        export_check, evaluation, session_options, latencies, familiarity, warnings,
+        export_check, evaluation, session_options, latencies, familiarity, warnings, clarity,
     )
     with stage("bundle"):
         meta = bundle_meta(run)
+        scale = chart_scale([agent_input(manifest.env, p.state) for p in prototypes])  # one scale for every chart
+        scenes = [prototype_scene(proto, manifest, data, renders) for proto in prototypes]
+        names = [manifest.actions[proto.action].name for proto in prototypes]
         images = {
-            entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
-            for entry, proto in zip(meta["prototypes"], prototypes)
+            entry["image"]: prototype_picture(proto, manifest, scene, name, scale=scale)
+            for entry, proto, scene, name in zip(meta["prototypes"], prototypes, scenes, names)
         }
-        images[SHEET] = prototype_sheet(
+        images[SHEET] = prototype_sheet(  # drawn at the sheet's card size, not shrunk from the full pictures
             f"{manifest.name}: the prototypes behind each action",
             [a.name for a in manifest.actions],
-            [(proto.action, proto.spec.name, proto.spec.weight, images[entry["image"]]) for entry, proto in zip(meta["prototypes"], prototypes)],
+            [(proto.action, proto.spec.name, proto.spec.weight, prototype_picture(proto, manifest, scene, name, CARD_WIDTH, scale))
+             for proto, scene, name in zip(prototypes, scenes, names)],
         )
         contents = BundleContents(
             name=manifest.name,
@@ -195,7 +210,7 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
-    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings)
+    return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings, said)
 
 
 def _spread(rows: np.ndarray, limit: int) -> np.ndarray:
