@@ -59,7 +59,7 @@ def measure(name: str, bundle_path: Path) -> dict:
     from pwconvert.agents import load_black_box
     from pwconvert.manifest import AgentSpec, EnvSpec
     from pwconvert.pipeline.collect import run_episodes
-    from pwconvert.runtime import Bundle, familiarity_scores
+    from pwconvert.runtime import Bundle
 
     bundle = Bundle.load(bundle_path)
     env = EnvSpec.from_json(bundle.meta["env"])
@@ -69,7 +69,7 @@ def measure(name: str, bundle_path: Path) -> dict:
 
     def ours(obs: np.ndarray):
         out = bundle.run(obs)
-        return out["action"], {"familiarity": familiarity_scores(out["similarities"])}
+        return out["action"], {"familiarity": out["familiarity"]}
 
     def theirs(obs: np.ndarray):
         return black_box.act(obs, actions)

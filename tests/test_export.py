@@ -43,7 +43,7 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
     model = export_policy(black_box, policy, {"action_names": ["a", "b"]})
     check = check_export(LatentProbe(model), black_box, policy, STATES)
     # check_export raises beyond its tolerance; what it reports must also show that it compared every output
-    assert check.states == 200 and set(check.max_abs_diff) == {"similarities", "action_values", *(["action"] if kind == "box" else [])}
+    assert check.states == 200 and set(check.max_abs_diff) == {"similarities", "action_values", "contributions", "familiarity", *(["action"] if kind == "box" else [])}
     assert max(check.max_abs_diff.values()) < 1e-4  # a fixed bound, independent of the tolerance's widening near prototypes
 
     path = tmp_path / "model.onnx"
@@ -56,8 +56,10 @@ def test_onnx_matches_torch_and_keeps_the_contract(kind: str, torchscript_agent:
     assert [i.name for i in session.get_inputs()] == ["obs"] and [o.name for o in session.get_outputs()] == list(OUTPUTS)
     expected = torch_outputs(policy, black_box.latents(STATES))  # torch on the black box's own latents, not the graph's
     for batch in (1, 33):
-        action, values, sims = session.run(None, {"obs": STATES[:batch]})
-        assert values.shape == (batch, 2) and sims.shape == (batch, 3)
+        action, values, sims, contributions, familiarity = session.run(None, {"obs": STATES[:batch]})
+        assert values.shape == (batch, 2) and sims.shape == contributions.shape == (batch, 3) and familiarity.shape == (batch,)
+        np.testing.assert_allclose(contributions, expected["contributions"][:batch], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(familiarity, expected["familiarity"][:batch], rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(sims, expected["similarities"][:batch], rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(values, expected["action_values"][:batch], rtol=1e-4, atol=1e-4)
         if kind == "discrete":
@@ -97,7 +99,7 @@ def test_exported_continuous_actions_never_leave_the_bounds(torchscript_agent: P
     torch.manual_seed(0)
     net = PWNet(torch.as_tensor(black_box.latents(STATES[:3])), torch.tensor([[100.0, -100.0, 0.0], [0.0, 0.0, 100.0]]), activations, 6, 1e-5)
     model = export_policy(black_box, ExportedPolicy(net, ActionMap(space)).eval(), {})
-    action, values, _ = make_session(model.SerializeToString()).run(None, {"obs": STATES})
+    action, values, *_ = make_session(model.SerializeToString()).run(None, {"obs": STATES})
     assert np.abs(values).max() > 10  # saturated
     assert np.all(action >= space.low) and np.all(action <= space.high)
     assert np.isin(space.high, action).all()  # the ceiling was reached, so it was tested

@@ -78,7 +78,7 @@ def test_continuous_activations_and_clipping() -> None:
     space = ActionSpace("box", 2, low=np.array([-0.5, 0.0], np.float32), high=np.array([0.5, 0.3], np.float32))
     policy = ExportedPolicy(net, ActionMap(space))
     z = torch.randn(50, 8)
-    action, values, sims = policy(z)
+    action, values, sims, _, _ = policy(z)
     expected = torch.stack([torch.tanh(values[:, 0]), torch.relu(values[:, 1])], dim=1)
     torch.testing.assert_close(action, torch.minimum(torch.maximum(expected, torch.tensor([-0.5, 0.0])), torch.tensor([0.5, 0.3])))
     assert sims.shape == (50, 3)
@@ -86,7 +86,7 @@ def test_continuous_activations_and_clipping() -> None:
 
 def test_discrete_action_is_argmax_plus_start() -> None:
     policy = ExportedPolicy(_net(), ActionMap(ActionSpace("discrete", 2, start=3)))
-    action, values, _ = policy(torch.randn(20, 8))
+    action, values, *_ = policy(torch.randn(20, 8))
     assert action.dtype == torch.int64
     torch.testing.assert_close(action, values.argmax(dim=1) + 3)
 

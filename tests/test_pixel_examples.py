@@ -49,12 +49,12 @@ def shortened(name: str, folder: Path, steps: int) -> Path:
 def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape: tuple[int, ...], tmp_path: Path) -> None:
     result = wrap(EXAMPLES / name / "agent.pt", shortened(name, tmp_path, steps), tmp_path / "out")
     meta = json.loads((result.bundle / "bundle.json").read_text())
-    assert meta["model"]["input"] == {"name": "obs", "dtype": "uint8", "shape": ["batch", *shape]}
+    assert (meta["model"]["input"]["dtype"], meta["model"]["input"]["shape"]) == ("uint8", ["batch", *shape])
     env = make_env(EnvSpec.from_json(meta["env"]))  # what an app rebuilds from the bundle alone
     obs, _ = env.reset(seed=5)
     assert obs.dtype == np.uint8 and obs.shape == shape
     session = ort.InferenceSession(str(result.bundle / "model.onnx"), providers=["CPUExecutionProvider"])
-    action, _, similarities = session.run(None, {"obs": obs[None]})
+    action, _, similarities, *_ = session.run(None, {"obs": obs[None]})
     assert env.action_space.contains(action[0] if meta["action_space"]["type"] == "discrete" else action[0].astype(np.float32))
     assert similarities.shape == (1, len(meta["prototypes"]))
     bundle = Bundle.load(result.bundle)

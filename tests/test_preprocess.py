@@ -307,10 +307,10 @@ def test_a_cnn_agent_wraps_from_a_manifest_with_declared_preprocessing(stacks: n
     meta = json.loads((bundle / "bundle.json").read_text())
     assert meta["env"]["stack"] == {"frames": 4, "order": "newest_first", "padding": "reset"}
     assert meta["env"]["preprocess"] == yaml.safe_load(yaml.safe_dump(PONG_STEPS))
-    assert meta["model"]["input"] == {"name": "obs", "dtype": "uint8", "shape": ["batch", 4, 210, 160, 3]}
+    assert (meta["model"]["input"]["dtype"], meta["model"]["input"]["shape"]) == ("uint8", ["batch", 4, 210, 160, 3])
     assert "the agent sees (4, 64, 80) float32" in meta["source_agent"]["details"]["env_preprocess"]
     session = ort.InferenceSession(str(bundle / "model.onnx"))
-    action, _, sims = session.run(None, {"obs": stacks[:3]})  # raw stacks of frames, as env.step returns them
+    action, _, sims, *_ = session.run(None, {"obs": stacks[:3]})  # raw stacks of frames, as env.step returns them
     assert action.shape == (3,) and sims.shape == (3, 6)
     assert runner.invoke(app, ["validate", str(bundle)]).exit_code == 0
     # validate and evaluate reload the agent from the bundle's record, preprocessing included

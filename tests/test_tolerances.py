@@ -24,9 +24,14 @@ def widening(d2: np.ndarray, size: int, delta: np.ndarray) -> np.ndarray:
     return (2.0 * np.sqrt(d2 * size) * delta + size * delta**2) * (1.0 / (d2 + EPS) - 1.0 / (d2 + 1.0))
 
 
+def explained(out: dict[str, np.ndarray], weights: np.ndarray) -> dict[str, np.ndarray]:
+    """`out` with the explanation outputs the graph computes from its similarities."""
+    return {**out, "contributions": out["similarities"] * weights.sum(axis=0), "familiarity": out["similarities"].mean(axis=-1)}
+
+
 def outputs(sims: np.ndarray, weights: np.ndarray) -> dict[str, np.ndarray]:
     values = sims @ weights.T
-    return {"similarities": sims, "action_values": values, "action": np.argmax(values, axis=1)}
+    return explained({"similarities": sims, "action_values": values, "action": np.argmax(values, axis=1)}, weights)
 
 
 def test_similarity_tolerance_follows_the_formula_over_every_decade_of_d2() -> None:
@@ -140,6 +145,7 @@ def test_continuous_actions_inherit_scale_times_the_value_tolerance(factor: floa
     scale = np.array([2.0])
     expected = {"similarities": sims, "action_values": sims @ weights.T}
     expected["action"] = np.tanh(expected["action_values"]) * scale
+    expected = explained(expected, weights)
     allowed = 1e-5 + scale * (1e-5 + similarity_tolerance(sims, p, EPS, 1e-5, 1e-5) @ np.abs(weights).T)
     got = {k: v.copy() for k, v in expected.items()}
     got["action"] = got["action"] + factor * allowed
@@ -154,10 +160,11 @@ def test_continuous_actions_inherit_scale_times_the_value_tolerance(factor: floa
 def test_identical_zero_and_empty_outputs_pass_with_nothing_used() -> None:
     p = np.zeros((2, 4))
     weights = np.eye(2)
-    zeros = {"similarities": np.zeros((3, 2)), "action_values": np.zeros((3, 2)), "action": np.zeros(3, np.int64)}
+    zeros = explained({"similarities": np.zeros((3, 2)), "action_values": np.zeros((3, 2)), "action": np.zeros(3, np.int64)}, weights)
     result = compare_outputs(zeros, zeros, weights, None, p, EPS, 1e-5, 1e-5)
-    assert result.passed and result.tolerance_used == 0.0 and result.max_abs_diff == {"similarities": 0.0, "action_values": 0.0}
-    empty = {"similarities": np.zeros((0, 2)), "action_values": np.zeros((0, 2)), "action": np.zeros(0, np.int64)}
+    assert result.passed and result.tolerance_used == 0.0
+    assert result.max_abs_diff == {"similarities": 0.0, "action_values": 0.0, "contributions": 0.0, "familiarity": 0.0}
+    empty = explained({"similarities": np.zeros((0, 2)), "action_values": np.zeros((0, 2)), "action": np.zeros(0, np.int64)}, weights)
     result = compare_outputs(empty, empty, weights, None, p, EPS, 1e-5, 1e-5)
     assert result.passed and result.tolerance_used == 0.0 and result.action_mismatches == 0
 
@@ -175,3 +182,21 @@ def test_a_float32_copy_of_large_similarities_is_within_tolerance_and_a_real_dif
     result = compare_outputs(off, expected, weights, None, p, EPS, 1e-5, 1e-5)
     assert not result.passed and result.tolerance_used > 10
     assert isinstance(result, Comparison) and "similarities differ beyond tolerance on 1 states" in result.problems[0]
+
+
+@pytest.mark.parametrize("name", ["contributions", "familiarity"])
+@pytest.mark.parametrize(("factor", "passes"), [(0.99, True), (1.01, False)])
+def test_the_explanation_outputs_get_their_similarities_tolerance(name: str, factor: float, passes: bool) -> None:
+    p = np.zeros((2, 4))
+    weights = np.array([[-3.0, 0.0], [0.0, 1.0]])
+    sims = sim(np.array([[0.5, 2.0]]))
+    expected = outputs(sims, weights)
+    per_sim = similarity_tolerance(sims, p, EPS, 1e-5, 1e-5)
+    allowed = 1e-5 + (per_sim * np.abs(weights).sum(axis=0) if name == "contributions" else per_sim.mean(axis=-1))
+    got = {k: v.copy() for k, v in expected.items()}
+    got[name] = got[name] - factor * allowed  # only this output is off
+    result = compare_outputs(got, expected, weights, None, p, EPS, 1e-5, 1e-5)
+    assert result.passed is passes
+    assert result.tolerance_used == pytest.approx(factor, rel=1e-9)
+    if not passes:
+        assert result.problems == [f"{name} differ beyond tolerance on 1 states (max |difference| {result.max_abs_diff[name]:.3g})"]

@@ -19,7 +19,7 @@ from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.package import refresh
 from pwconvert.progress import Progress, status
-from pwconvert.runtime import Bundle, familiarity_scores
+from pwconvert.runtime import Bundle
 from pwconvert.runtime.integrity import sha256_file
 
 EVALUATION_FORMAT = 1
@@ -55,7 +55,7 @@ def evaluate_bundle(
 
     def policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         out = bundle.run(obs)
-        return out["action"], {"familiarity": familiarity_scores(out["similarities"])}
+        return out["action"], {"familiarity": out["familiarity"]}
 
     black_box = None
     if agent is not None:

@@ -148,13 +148,15 @@ at P*D = 32 at batch 1 and 1024; at P*D = 200 it ties at batch 1 and is 35% slow
 
 
 class ExportedPolicy(nn.Module):
-    """z -> (action, action_values, similarities): the bundle's three outputs, laid out for a fast ONNX graph.
+    """z -> the bundle's outputs (pwconvert.runtime.OUTPUTS), laid out for a fast ONNX graph.
 
-    `forward` computes exactly PWNet's function in fewer, cheaper graph nodes (per-node dispatch dominates
-    at batch 1): all first layers are one matmul on stacked weights, the cached prototypes are folded into the
-    second layers' biases (h - p = W2 r + (b2 - p)), the second layers are one block-diagonal matmul while
-    small, and the squared distance per head is a matmul with a block-summing matrix. `reference` is the plain
-    PWNet computation the exported graph is checked against.
+    `forward` computes exactly PWNet's function, plus each prototype's contribution W' * sim and the familiarity
+    (mean similarity), in fewer, cheaper graph nodes (per-node dispatch dominates at batch 1): all first layers are
+    one matmul on stacked weights, the cached prototypes are folded into the second layers' biases
+    (h - p = W2 r + (b2 - p)), the second layers are one block-diagonal matmul while small, and one matmul with a
+    bias gives [d^2 + 1 | d^2 + eps] per head. After one Log, similarities, contributions and action values are
+    all linear in [log(d^2 + 1) | log(d^2 + eps)], so one matmul and one Split give the three of them.
+    `reference` is the plain PWNet computation the exported graph is checked against.
     """
 
     def __init__(self, model: PWNet, actions: ActionMap) -> None:
@@ -170,20 +172,25 @@ class ExportedPolicy(nn.Module):
             self.needed = needed_action_steps(model.activations, actions)
         heads = model.heads
         count, latent, size = heads.w1.shape
-        self.count, self.size = count, size
+        self.count, self.size, self.actions = count, size, model.weights.shape[0]
         self.block_diagonal = count * size <= BLOCK_DIAGONAL_LIMIT
         with torch.no_grad():
             self.register_buffer("w1", heads.w1.permute(1, 0, 2).reshape(latent, count * size).clone())  # (L, P*D)
             self.register_buffer("b1", heads.b1.reshape(count * size).clone())
             shift = heads.b2 - model.cached_prototypes  # (P, D)
+            pair = torch.cat([torch.eye(count)] * 2, dim=1)  # (P, 2P): d^2 twice
             if self.block_diagonal:
                 self.register_buffer("w2", torch.block_diag(*heads.w2.unbind(0)).clone())  # (P*D, P*D)
                 self.register_buffer("shift", shift.reshape(count * size).clone())
-                self.register_buffer("block_sum", torch.block_diag(*[torch.ones(size, 1)] * count))  # (P*D, P)
+                self.register_buffer("block_sum", torch.block_diag(*[torch.ones(size, 1)] * count) @ pair)  # (P*D, 2P)
             else:
                 self.register_buffer("w2", heads.w2.clone())  # (P, D, D)
                 self.register_buffer("shift", shift.unsqueeze(1).clone())  # (P, 1, D)
-            self.register_buffer("weights_t", model.weights.T.contiguous().clone())  # (P, M)
+                self.register_buffer("block_sum", pair)
+            self.register_buffer("offsets", torch.cat([torch.ones(count), torch.full((count,), model.eps)]))  # (2P,)
+            weights_t = model.weights.T.contiguous()  # (P, M)
+            linear = torch.cat([torch.eye(count), torch.diag(weights_t.sum(dim=1)), weights_t], dim=1)  # sims, contributions, values
+            self.register_buffer("readout", torch.cat([linear, -linear]))  # (2P, 2P + M)
 
     def _act(self, values: torch.Tensor) -> torch.Tensor:
         if self.discrete:
@@ -214,20 +221,21 @@ class ExportedPolicy(nn.Module):
             out = torch.minimum(out, self.high)
         return out
 
-    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, ...]:
         r = (z @ self.w1 + self.b1).reshape(-1, self.count, self.size)  # (B, P, D)
         r = F.relu(F.layer_norm(r, (self.size,), eps=NORM_EPS))
         if self.block_diagonal:
             u = r.reshape(-1, self.count * self.size) @ self.w2 + self.shift  # (B, P*D): h - p per head
-            d2 = (u * u) @ self.block_sum  # (B, P)
+            squares = u * u
         else:
             u = torch.matmul(r.transpose(0, 1), self.w2) + self.shift  # (P, B, D)
-            d2 = (u * u).sum(dim=-1).transpose(0, 1)  # (B, P)
-        sims = torch.log((d2 + 1.0) / (d2 + self.model.eps))
-        values = sims @ self.weights_t
-        return self._act_in_graph(values), values, sims
+            squares = (u * u).sum(dim=-1).transpose(0, 1)  # (B, P)
+        logs = torch.log(torch.addmm(self.offsets, squares, self.block_sum))  # (B, 2P): [log(d2 + 1) | log(d2 + eps)]
+        sims, contributions, values = torch.split(logs @ self.readout, [self.count, self.count, self.actions], dim=1)
+        return self._act_in_graph(values), values, sims, contributions, sims.mean(dim=-1)
 
-    def reference(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def reference(self, z: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The same outputs by PWNet's own computation."""
         values, sims = self.model(z)
-        return self._act(values), values, sims
+        contributions = sims * self.model.weights.sum(dim=0)  # W' has one nonzero per prototype: its own action's
+        return self._act(values), values, sims, contributions, sims.mean(dim=-1)
