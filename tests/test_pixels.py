@@ -52,14 +52,15 @@ def test_a_pixel_bundle_takes_uint8_frames_and_records_its_wrappers(sb3_zoo, tmp
     bundle = tmp_path / "out" / "dots.pwnet"
     meta = json.loads((bundle / "bundle.json").read_text())
     assert meta["env"]["wrappers"] == [{"name": "GrayscaleObservation", "kwargs": {}}, {"name": "FrameStackObservation", "kwargs": {"stack_size": 4}}]
-    assert meta["model"]["input"] == {"name": "obs", "dtype": "uint8", "shape": ["batch", 4, 36, 36]}
+    contract = meta["model"]["input"]
+    assert (contract["dtype"], contract["shape"], contract["range"]) == ("uint8", ["batch", 4, 36, 36], {"low": 0, "high": 255, "enforced": True})
     assert "HWC->CHW" not in meta["source_agent"]["details"]["preprocessing"] and "/255" in meta["source_agent"]["details"]["preprocessing"]
     # onnxruntime alone, on what the wrapped environment returns
     session = ort.InferenceSession(str(bundle / "model.onnx"))
     assert session.get_inputs()[0].type == "tensor(uint8)"
     env = make_env(EnvSpec.from_json(meta["env"]))
     obs, _ = env.reset(seed=1)
-    action, values, sims = session.run(None, {"obs": obs[None]})
+    action, values, sims, *_ = session.run(None, {"obs": obs[None]})
     assert action.shape == (1,) and 0 <= int(action[0]) < 5 and sims.shape == (1, 5)
     assert runner.invoke(app, ["validate", str(bundle)]).exit_code == 0
     prototype = next((bundle / "prototypes").glob("*.png"))

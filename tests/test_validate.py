@@ -34,7 +34,8 @@ def test_the_example_bundle_passes_every_check(example_wrap) -> None:
     report = validate_bundle(example_wrap.bundle)
     assert report.passed, report.text()
     assert [c.name for c in report.checks] == [
-        "schema", "sha256", "onnx-checker", "metadata", "interface", "test-vectors", "prototype-states", "weights", "action-space",
+        "schema", "sha256", "onnx-checker", "metadata", "interface", "test-vectors", "test-vectors-json", "prototype-states", "weights",
+        "action-space",
     ]
     assert all(c.line().startswith("PASS") for c in report.checks)
 
@@ -43,7 +44,7 @@ def test_cli_prints_one_line_per_check_and_exits_0(example_wrap) -> None:
     result = runner.invoke(app, ["validate", str(example_wrap.bundle)])
     assert result.exit_code == 0, result.output
     lines = result.output.strip().splitlines()
-    assert len(lines) == 10 and lines[-1].endswith("bundle is valid")
+    assert len(lines) == 11 and lines[-1].endswith("bundle is valid")
     assert "test-vectors" in lines[5] and "tolerance" in lines[5]
 
 
@@ -70,7 +71,29 @@ def test_altered_weights_in_the_graph_are_caught_even_after_rehashing(bundle_cop
     onnx.save_model(model, str(bundle_copy / "model.onnx"))
     _rehash(bundle_copy)
     failed = _failed(bundle_copy)
-    assert set(failed) == {"test-vectors", "prototype-states"}
+    assert set(failed) == {"test-vectors", "test-vectors-json", "prototype-states"}
+
+
+@pytest.mark.parametrize(("part", "problem"), [
+    ("tolerance", "familiarity: tolerances are not the float32-aware ones"),
+    ("expected", "familiarity: expected values differ from test_vectors.npz"),
+])
+def test_a_resealed_test_vectors_json_that_disagrees_with_the_npz_is_caught(bundle_copy: Path, part: str, problem: str) -> None:
+    """Clients in other languages trust test_vectors.json alone: a wider tolerance or another expected value fails."""
+    from pwconvert.pipeline.vectors import decode, encode
+
+    path = bundle_copy / "test_vectors.json"
+    document = json.loads(path.read_text())
+    entry = document["outputs"]["familiarity"][part]
+    values = decode(entry)
+    values[3] = values[3] * 10 + 1
+    entry.update(encode(values))
+    path.write_text(json.dumps(document))
+    _rehash(bundle_copy)
+    failed = _failed(bundle_copy)
+    assert set(failed) == {"test-vectors-json"} and problem in failed["test-vectors-json"]
+    if part == "expected":
+        assert "familiarity: 1 entries beyond their tolerance" in failed["test-vectors-json"]
 
 
 def test_weights_file_that_disagrees_with_the_graph_is_caught(bundle_copy: Path) -> None:

@@ -26,6 +26,7 @@ from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import slug
 from pwconvert.pipeline.select import PrototypeChoice
 from pwconvert.pipeline.train import Splits, TrainResult
+from pwconvert.runtime.contract import input_contract
 from pwconvert.runtime.integrity import MODEL
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
@@ -57,6 +58,8 @@ class WrapRun:
     session_options: dict[str, Any]
     latencies: dict[str, float]
     familiarity: dict[str, Any]
+    requires: dict[str, Any]
+    """The oldest ONNX runtime the graph needs (runtime.contract.runtime_requirements)."""
     warnings: list[str] = field(default_factory=list)
     """What the wrap warned about the data (pipeline.diagnostics)."""
 
@@ -157,11 +160,14 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
         "model": {
             "file": MODEL,
             "opset": OPSET,
-            "input": {"name": "obs", "dtype": "uint8" if run.observation.dtype == "uint8" else "float32", "shape": ["batch", *run.observation.shape]},
+            "requires": run.requires,
+            "input": input_contract(run.observation),
             "outputs": {
                 "action": {"dtype": "int64" if action_space.discrete else "float32", "shape": ["batch"] if action_space.discrete else ["batch", action_space.size]},
                 "action_values": {"dtype": "float32", "shape": ["batch", action_space.size]},
                 "similarities": {"dtype": "float32", "shape": ["batch", len(run.prototypes)]},
+                "contributions": {"dtype": "float32", "shape": ["batch", len(run.prototypes)]},
+                "familiarity": {"dtype": "float32", "shape": ["batch"]},
             },
             "similarity_eps": eps,
             "max_similarity": math.log(1.0 / eps),

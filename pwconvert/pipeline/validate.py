@@ -16,15 +16,16 @@ from typing import Any
 import numpy as np
 
 from pwconvert.pipeline.tolerances import compare_outputs, similarity_tolerance
+from pwconvert.pipeline.vectors import ATOL as VECTOR_ATOL
+from pwconvert.pipeline.vectors import RTOL as VECTOR_RTOL
+from pwconvert.pipeline.vectors import expected_tolerances, read_vectors_json, tolerance_inputs
 from pwconvert.progress import Progress, status
 from pwconvert.runtime import OUTPUTS
-from pwconvert.runtime.integrity import BUNDLE_JSON, MODEL, TEST_VECTORS, WEIGHTS, file_hashes, read_meta
+from pwconvert.runtime.integrity import BUNDLE_JSON, MODEL, TEST_VECTORS, TEST_VECTORS_JSON, WEIGHTS, file_hashes, read_meta
 from pwconvert.runtime.sessions import input_dtype, make_session
 from pwconvert.schema_validation import schema_errors
 from pwconvert.spaces import ActionSpace
 
-VECTOR_RTOL = 1e-4
-VECTOR_ATOL = 1e-4
 SELF_SIMILARITY_TOL = 1e-3
 WEIGHTS_TOL = 1e-3
 ACCURACY_DROP = 0.02
@@ -182,24 +183,39 @@ def _interface(ctx: _Context) -> Outcome:
             "action": ((batch,), np.int64) if space.discrete else ((batch, m), np.float32),
             "action_values": ((batch, m), np.float32),
             "similarities": ((batch, p), np.float32),
+            "contributions": ((batch, p), np.float32),
+            "familiarity": ((batch,), np.float32),
         }
         for name, (shape, dtype) in want.items():
             if out[name].shape != shape or out[name].dtype != dtype:
                 problems.append(f"batch {batch}: {name} is {out[name].dtype}{list(out[name].shape)}, expected {np.dtype(dtype)}{list(shape)}")
-    return (not problems, "; ".join(problems) or "obs -> action, action_values, similarities; dynamic batch (1, 5)")
+    return (not problems, "; ".join(problems) or f"obs -> {', '.join(OUTPUTS)}; dynamic batch (1, 5)")
 
 
 def _test_vectors(ctx: _Context) -> Outcome:
     v = ctx.vectors
-    meta = ctx.meta
-    weights = np.zeros((ctx.action_space.size, len(meta["prototypes"])))
-    for j, proto in enumerate(meta["prototypes"]):
-        weights[proto["action"], j] = proto["weight"]
-    scale = None if ctx.action_space.discrete else np.asarray(meta["action_map"]["scale"], np.float64)
-    result = compare_outputs(ctx.run(v["obs"]), v, weights, scale, v["prototypes"], meta["model"]["similarity_eps"], VECTOR_RTOL, VECTOR_ATOL)
+    weights, scale, eps = tolerance_inputs(ctx.meta)
+    result = compare_outputs(ctx.run(v["obs"]), v, weights, scale, v["prototypes"], eps, VECTOR_RTOL, VECTOR_ATOL)
     worst = max(result.max_abs_diff.values())
     measured = f"{len(v['obs'])} states, max |diff| {worst:.2g} ({100 * result.tolerance_used:.0f}% of tolerance)"
     return (result.passed, measured + (f"; {'; '.join(result.problems)}" if result.problems else ""), f"{VECTOR_ATOL:g} + {VECTOR_RTOL:g}*|x|, float32-aware")
+
+
+def _test_vectors_json(ctx: _Context) -> Outcome:
+    """test_vectors.json (what clients in other languages check against) says what the .npz says, and the graph meets it."""
+    obs, expected, tolerances = read_vectors_json((ctx.path / TEST_VECTORS_JSON).read_text())
+    v = ctx.vectors
+    problems = [] if np.array_equal(obs, v["obs"]) and obs.dtype == v["obs"].dtype else ["obs differ from test_vectors.npz"]
+    recomputed = expected_tolerances(v, ctx.meta)
+    for name in OUTPUTS:
+        if not np.array_equal(expected[name], v[name]):
+            problems.append(f"{name}: expected values differ from test_vectors.npz")
+        if not np.array_equal(tolerances[name], recomputed[name]):
+            problems.append(f"{name}: tolerances are not the float32-aware ones of rtol {VECTOR_RTOL:g}, atol {VECTOR_ATOL:g}")
+    got = ctx.run(obs)
+    outside = {name: int(np.sum(np.abs(got[name].astype(np.float64) - expected[name]) > tolerances[name])) for name in OUTPUTS}
+    problems += [f"{name}: {count} entries beyond their tolerance" for name, count in outside.items() if count]
+    return (not problems, "; ".join(problems) or f"{len(obs)} states, every output entry within its recorded tolerance", "per entry, as recorded")
 
 
 def _prototypes(ctx: _Context) -> Outcome:
@@ -306,6 +322,7 @@ BUNDLE_CHECKS: tuple[tuple[str, Callable[[_Context], Outcome]], ...] = (
     ("metadata", _metadata),
     ("interface", _interface),
     ("test-vectors", _test_vectors),
+    ("test-vectors-json", _test_vectors_json),
     ("prototype-states", _prototypes),
     ("weights", _weights),
     ("action-space", _action_space),

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnxruntime
 
 from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
@@ -45,9 +46,10 @@ from pwconvert.pipeline.select import check_manifest, select_prototypes
 from pwconvert.pipeline.sources import collect_black_box
 from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
 from pwconvert.pipeline.validate import Report, validate_bundle
+from pwconvert.pipeline.vectors import vectors_json
 from pwconvert.progress import Progress, status
-from pwconvert.runtime import familiarity_scores
-from pwconvert.runtime.integrity import MODEL_CARD, REPORT, SHEET
+from pwconvert.runtime.contract import runtime_requirements
+from pwconvert.runtime.integrity import MODEL_CARD, REPORT, SHEET, TEST_VECTORS_JSON
 from pwconvert.runtime.sessions import input_dtype, make_session, tune_session_options
 
 CHECK_STATES = 3000
@@ -152,6 +154,7 @@ def wrap(
         export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
         session_options, latencies = tune_session_options(model.SerializeToString(), observation.shape)
         familiarity = _calibrate_familiarity(probe, data, splits, manifest.evaluation.familiarity_target)
+        requires = runtime_requirements(model.ir_version, max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), onnxruntime.__version__)
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
@@ -160,7 +163,7 @@ def wrap(
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
-        export_check, evaluation, session_options, latencies, familiarity, warnings,
+        export_check, evaluation, session_options, latencies, familiarity, requires, warnings,
     )
     with stage("bundle"):
         meta = bundle_meta(run)
@@ -173,16 +176,18 @@ def wrap(
             [a.name for a in manifest.actions],
             [(proto.action, proto.spec.name, proto.spec.weight, images[entry["image"]]) for entry, proto in zip(meta["prototypes"], prototypes)],
         )
+        vectors = test_vectors(run)
         contents = BundleContents(
             name=manifest.name,
             meta=meta,
             model=model,
             weights=weight_tensors(run),
             weights_metadata={"format": f"pwconvert-pwnet-{BUNDLE_FORMAT_VERSION}", "similarity_eps": repr(manifest.training.eps)},
-            test_vectors=test_vectors(run),
+            test_vectors=vectors,
             images=images,
             arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
-            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET)},
+            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET),
+                       TEST_VECTORS_JSON: lambda final: vectors_json(vectors, final)},
         )
         reports: list[Report] = []
 
@@ -210,7 +215,7 @@ def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Split
     new in-distribution episodes stay within the target; `wrap`'s evaluation measures that rate on fresh seeds.
     """
     rows = _spread(np.concatenate([splits.val, splits.test]), CALIBRATION_STATES)
-    scores = familiarity_scores(probe.run(data.obs[rows])[1]["similarities"])
+    scores = probe.run(data.obs[rows])[1]["familiarity"]
     return {
         "score": "mean similarity to the prototypes",
         "threshold": float(np.quantile(scores, CALIBRATION_SHARE * target)),
@@ -228,8 +233,8 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
     spec = manifest.evaluation
 
     def ours_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        action, sims = session.run(["action", "similarities"], {"obs": obs.astype(feed, copy=False)})
-        return action, {"familiarity": familiarity_scores(sims)}
+        action, familiarity = session.run(["action", "familiarity"], {"obs": obs.astype(feed, copy=False)})
+        return action, {"familiarity": familiarity}
 
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
         ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,

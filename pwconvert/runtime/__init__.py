@@ -16,11 +16,13 @@ import numpy as np
 import onnxruntime as ort
 
 from pwconvert.errors import BundleError
+from pwconvert.runtime.contract import check_onnxruntime
 from pwconvert.runtime.integrity import MODEL, read_meta, verify_bundle
 from pwconvert.runtime.sessions import input_dtype, make_session
 from pwconvert.spaces import ActionSpace, ObservationSpace
 
-OUTPUTS = ("action", "action_values", "similarities")
+OUTPUTS = ("action", "action_values", "similarities", "contributions", "familiarity")
+"""What model.onnx computes: the action and its explanation, so every runtime reads them off the graph."""
 
 
 @dataclass(frozen=True)
@@ -58,11 +60,6 @@ class Explanation:
     """familiarity below the bundle's calibrated threshold (None for a bundle without a calibration)."""
 
 
-def familiarity_scores(similarities: np.ndarray) -> np.ndarray:
-    """(B, P) similarities -> (B,) familiarity: the mean similarity to the prototypes."""
-    return similarities.mean(axis=-1)
-
-
 class Bundle:
     """A loaded `NAME.pwnet/` directory."""
 
@@ -87,7 +84,6 @@ class Bundle:
         )
         self._proto_action = np.array([p.action for p in self.prototypes])
         self.input_dtype = input_dtype(session)
-        self._proto_weight = np.array([p.weight for p in self.prototypes], dtype=np.float32)
 
     @classmethod
     def load(cls, path: str | Path, threads: int | None = None, verify: bool = True) -> Bundle:
@@ -99,11 +95,16 @@ class Bundle:
         meta = read_meta(path)
         if verify:
             verify_bundle(path, meta)
+        check_onnxruntime(meta, ort.__version__)
         model_path = path / MODEL
         settings = dict(meta.get("runtime") or {})
         if threads is not None:
             settings["intra_op_num_threads"] = threads
-        return cls(path, meta, make_session(model_path, settings))
+        session = make_session(model_path, settings)
+        missing = [name for name in OUTPUTS if name not in {o.name for o in session.get_outputs()}]
+        if missing:
+            raise BundleError(f"{model_path}: the graph has no {', '.join(missing)} output(s); it was made by an older pwconvert. Re-run `pwconvert wrap` to get a bundle this runtime reads.")
+        return cls(path, meta, session)
 
     def batch(self, obs: Any) -> tuple[np.ndarray, bool]:
         """`obs` as the graph's input batch; a wrong shape, kind or value is refused, never silently turned into an action."""
@@ -126,7 +127,7 @@ class Bundle:
         return (array[None], True) if raw.shape == shape else (array, False)
 
     def run(self, obs: Any) -> dict[str, np.ndarray]:
-        """All three outputs for a batch (or one observation, as a batch of 1)."""
+        """Every output (OUTPUTS) for a batch (or one observation, as a batch of 1)."""
         batch, _ = self.batch(obs)
         return dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {"obs": batch})))
 
@@ -149,7 +150,9 @@ class Bundle:
         threshold = self.familiarity_threshold
         if threshold is None:
             raise BundleError(f"{self.path}: this bundle has no familiarity calibration; re-wrap it with pwconvert >= 0.1.")
-        return familiarity_scores(self.run(obs)["similarities"]) < threshold
+        batch, _ = self.batch(obs)
+        (familiarity,) = self.session.run(["familiarity"], {"obs": batch})
+        return familiarity < threshold
 
     def explain(self, obs: Any) -> Explanation:
         """The decision on one observation, with every prototype's similarity and contribution."""
@@ -157,8 +160,7 @@ class Bundle:
         if not single:
             raise ValueError("explain takes one observation; call it per state, or use run() for a batch")
         out = self.run(batch)
-        sims = out["similarities"][0]
-        contributions = self._proto_weight * sims
+        sims, contributions = out["similarities"][0], out["contributions"][0]
         if self.action_space.discrete:
             chosen = int(out["action"][0]) - self.action_space.start
             own = np.flatnonzero(self._proto_action == chosen)
@@ -170,7 +172,7 @@ class Bundle:
                 for own in (np.flatnonzero(self._proto_action == i) for i in range(self.action_space.size))
             )
             action = out["action"][0]
-        score = float(familiarity_scores(sims))
+        score = float(out["familiarity"][0])
         threshold = self.familiarity_threshold
         return Explanation(
             action=action,

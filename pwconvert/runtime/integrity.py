@@ -8,11 +8,13 @@ from pathlib import Path
 from typing import Any
 
 from pwconvert.errors import BundleError
+from pwconvert.runtime.canonical import canonical
 
 BUNDLE_JSON = "bundle.json"
 MODEL = "model.onnx"
 WEIGHTS = "weights.safetensors"
 TEST_VECTORS = "test_vectors.npz"
+TEST_VECTORS_JSON = "test_vectors.json"
 MODEL_CARD = "README.md"
 REPORT = "report.html"
 SHEET = "sheet.png"
@@ -75,15 +77,20 @@ def meta_text(meta: dict[str, Any]) -> str:
     return json.dumps(meta, indent=2) + "\n"
 
 
+HASH_SCHEME = "sha256-rfc8785"
+"""sha256 of the UTF-8 bytes of RFC 8785 canonical JSON (runtime.canonical): any language's JSON parser and a JCS
+serialiser give the same text, so a client recomputes the hashes from the parsed bundle.json."""
+
+
 def integrity(meta: dict[str, Any]) -> dict[str, str]:
-    """sha256 of bundle.json's content without `integrity` and `run`, and of `run` alone.
+    """sha256 of bundle.json's content without `integrity` and `run`, and of `run` alone (HASH_SCHEME).
 
     `run` (creation time, timings) is what differs between two wraps of the same inputs; hashing it apart keeps
     content_sha256 identical across such wraps while an edit to either part is still detected.
     """
     content = {k: v for k, v in meta.items() if k not in ("integrity", "run")}
-    digest = lambda value: hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()  # noqa: E731
-    return {"content_sha256": digest(content), "run_sha256": digest(meta.get("run"))}
+    digest = lambda value: hashlib.sha256(canonical(value).encode()).hexdigest()  # noqa: E731
+    return {"scheme": HASH_SCHEME, "content_sha256": digest(content), "run_sha256": digest(meta.get("run"))}
 
 
 def verify_bundle(path: Path, meta: dict[str, Any]) -> None:
