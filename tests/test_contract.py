@@ -12,6 +12,7 @@ import onnx
 import pytest
 
 from pwconvert.errors import BundleError
+from pwconvert.pipeline.validate import validate_bundle
 from pwconvert.runtime import OUTPUTS, Bundle
 from pwconvert.runtime.canonical import canonical, number_text
 from pwconvert.runtime.contract import check_onnxruntime, input_contract, minimum_onnxruntime
@@ -82,6 +83,10 @@ def test_a_bundle_records_its_contract_and_an_old_onnxruntime_is_refused(bundle_
     _reseal(bundle_copy, meta)
     with pytest.raises(BundleError, match=r"model.requires.onnxruntime is 99.0"):
         Bundle.load(bundle_copy)
+    meta["model"]["requires"]["opset"] -= 1
+    _reseal(bundle_copy, meta)
+    failed = {c.name: c.measured for c in validate_bundle(bundle_copy).checks if not c.passed}
+    assert set(failed) == {"metadata"} and f"the graph is IR {model.ir_version}, opset {requires['opset'] + 1}" in failed["metadata"]
 
 
 def test_a_graph_without_the_explanation_outputs_is_refused(bundle_copy: Path) -> None:

@@ -159,7 +159,11 @@ def _metadata(ctx: _Context) -> Outcome:
         parsed = got if isinstance(value, str) else (json.loads(got) if got is not None else None)
         if parsed != value:
             wrong.append(f"{key}: graph has {got!r}")
-    return (not wrong, "; ".join(wrong) or "ONNX metadata_props agree with bundle.json")
+    requires = meta["model"].get("requires") or {}
+    opset = max(o.version for o in ctx.model.opset_import if o.domain in ("", "ai.onnx"))
+    if (requires.get("onnx_ir_version"), requires.get("opset")) != (ctx.model.ir_version, opset):
+        wrong.append(f"model.requires says IR {requires.get('onnx_ir_version')}, opset {requires.get('opset')}; the graph is IR {ctx.model.ir_version}, opset {opset}")
+    return (not wrong, "; ".join(wrong) or "ONNX metadata_props and model.requires agree with bundle.json")
 
 
 def _interface(ctx: _Context) -> Outcome:
