@@ -42,13 +42,20 @@ def node() -> str:
 
 @pytest.fixture(scope="module")
 def pixel_bundle(sb3_zoo, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A uint8 frame bundle of a small CNN agent (quick settings: what matters here is the input, not the fit)."""
+    """uint8 frames and continuous actions: a small SAC CNN agent (quick settings: what matters here is the interface)."""
+    from pwconvert.manifest import EnvSpec
+    from pwconvert.pipeline.envs import make_env, spaces_of
     from pwconvert.pipeline.wrap import wrap
 
     folder = tmp_path_factory.mktemp("js-pixels")
-    actions = [{"name": f"move {i}", "prototypes": [{"name": f"p{i}", "weight": 1.0, "state": {"select": "random"}}]} for i in range(5)]
-    manifest = quick_manifest(folder / "m.yaml", name="dots", env={"id": "PWConvertDots-v0"}, agent={"format": "sb3", "head": None}, actions=actions)
-    return wrap(sb3_zoo("ppo-cnn").path, manifest, folder / "out").bundle
+    zoo = sb3_zoo("sac-cnn")
+    _, space = spaces_of(make_env(EnvSpec(zoo.env_id)), EnvSpec(zoo.env_id))
+    ideal = lambda i, sign: [sign if j == i else 0.0 for j in range(space.size)]  # noqa: E731
+    actions = [{"name": f"d{i}", "activation": "tanh", "prototypes": [{"name": f"hi{i}", "weight": 1.0, "state": {"ideal": ideal(i, 1.0)}},
+                                                                      {"name": f"lo{i}", "weight": -1.0, "state": {"ideal": ideal(i, -1.0)}}]}
+               for i in range(space.size)]
+    manifest = quick_manifest(folder / "m.yaml", name="dots", env={"id": zoo.env_id}, agent={"format": "sb3", "head": None}, actions=actions)
+    return wrap(zoo.path, manifest, folder / "out").bundle
 
 
 @pytest.fixture(scope="module")
