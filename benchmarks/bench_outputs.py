@@ -1,0 +1,112 @@
+"""Batch-1 latency of each example's bundle graph against its black box alone, without wrapping anything.
+
+    python benchmarks/bench_outputs.py            # a few minutes on 2 cores; rewrites benchmarks/outputs.json and OUTPUTS.md
+
+The bundle graph carries the explanation outputs (contributions, familiarity) beside the action; this measures
+what the whole graph costs against the agent exported alone (its encoder, its own head, argmax or clipping: see
+bench_inference.black_box_graph), for the MLP and the pixel examples. Each graph is built as `wrap` builds it from
+the example's manifest (its black box, prototypes, W', activations, prototype size) with freshly initialised
+heads on random prototype states, since latency does not depend on the trained values. Both graphs get the same
+input under one thread, timed in alternating blocks (common.paired): the ratio is the median of adjacent blocks'.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import bench_inference  # noqa: E402
+from common import EXAMPLES, machine, paired  # noqa: E402
+
+CASES = {"cartpole": "agent.pt", "lunarlander": "agent.zip", "carracing": "agent.pt", "breakout": "agent.pt"}
+BOUNDS = {"mlp": 1.5, "pixels": 1.25}
+"""The issue's goals for the bundle / black box ratio at batch 1."""
+
+
+def graphs(name: str, agent: str) -> tuple[bytes, bytes, np.ndarray, bool]:
+    """(bundle graph, black box graph, one observation, pixels?) for an example, built from its manifest."""
+    from pwconvert.agents import load_black_box
+    from pwconvert.manifest import load_manifest
+    from pwconvert.pipeline.envs import make_env, spaces_of
+    from pwconvert.pipeline.export import export_policy, take_uint8
+    from pwconvert.pipeline.model import ExportedPolicy, PWNet
+
+    manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
+    observation, space = spaces_of(make_env(manifest.env), manifest.env)
+    black_box = load_black_box(EXAMPLES / name / agent, manifest.agent, observation, env=manifest.env)
+    specs = [(i, p) for i, action in enumerate(manifest.actions) for p in action.prototypes]
+    weights = torch.zeros((space.size, len(specs)))
+    for j, (i, proto) in enumerate(specs):
+        weights[i, j] = proto.weight
+    activations = () if space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
+    torch.manual_seed(0)
+    latents = torch.from_numpy(black_box.latents(bench_inference.random_observations(observation, len(specs))))
+    model = PWNet(latents, weights, activations, manifest.training.prototype_size, manifest.training.eps)
+    pixels = observation.dtype == "uint8"
+    bundle = export_policy(black_box, ExportedPolicy(model, black_box.action_map(space)).eval(), {}, uint8_input=pixels)
+    alone = bench_inference.black_box_graph(black_box, space)
+    alone = take_uint8(alone) if pixels else alone
+    obs = bench_inference.random_observations(observation, 1)
+    return bundle.SerializeToString(), alone.SerializeToString(), obs, pixels
+
+
+def measure(name: str, agent: str) -> dict:
+    from pwconvert.runtime.sessions import make_session
+
+    bundle, alone, obs, pixels = graphs(name, agent)
+    ours, theirs = make_session(bundle), make_session(alone)
+    outputs = [o.name for o in ours.get_outputs()]
+    feed = {"obs": obs}
+    timing = paired(lambda: theirs.run(None, feed), lambda: ours.run(None, feed), rounds=150, block_seconds=0.02)
+    kind = "pixels" if pixels else "mlp"
+    return {
+        "kind": kind, "outputs": outputs, "black_box_us": timing.a_us, "bundle_us": timing.b_us, "ratio": timing.ratio,
+        "ratio_quartiles": list(timing.ratio_iqr), "bound": BOUNDS[kind], "met": timing.ratio <= BOUNDS[kind],
+    }
+
+
+def report(r: dict) -> str:
+    m = r["machine"]
+    lines = [
+        "# The bundle graph against its black box at batch 1 (explanation outputs included)",
+        "",
+        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores, load average {r['load_average_1min']:.1f} at the start: other work "
+        f"shared the machine), onnxruntime {m['onnxruntime']}, one thread; rerun with "
+        "`python benchmarks/bench_outputs.py`. Heads freshly initialised (latency does not depend on the trained values); "
+        "the ratio is the median of adjacent blocks' ratios (quartiles beside it).",
+        "",
+        "| example | kind | black box ONNX (us) | bundle ONNX (us) | bundle / black box (quartiles) | bound |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in CASES:
+        e = r[name]
+        q = e["ratio_quartiles"]
+        lines.append(f"| {name} | {e['kind']} | {e['black_box_us']:.1f} | {e['bundle_us']:.1f} | {e['ratio']:.3f}x ({q[0]:.2f}-{q[1]:.2f}) | "
+                     f"<= {e['bound']} {'met' if e['met'] else 'missed'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "threads": 1, "batch": 1,
+                     "load_average_1min": os.getloadavg()[0]}
+    for name, agent in CASES.items():
+        print(f"{name} ...", flush=True)
+        results[name] = measure(name, agent)
+        print(json.dumps(results[name]), flush=True)
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "outputs.json"
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    out.with_name("OUTPUTS.md" if out.name == "outputs.json" else f"{out.stem}.md").write_text(report(results))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
