@@ -29,7 +29,7 @@ def test_cartpole_example_meets_the_paper(example_wrap) -> None:
     assert evaluation["pwnet"]["mean"] >= 0.97 * evaluation["black_box"]["mean"]
     assert example_wrap.fidelity["test"] >= 0.985
     export = example_wrap.export  # wrap raises if the graph is beyond tolerance; this checks what the check covered
-    assert export.states >= 1000 and set(export.max_abs_diff) == {"similarities", "action_values"}
+    assert export.states >= 1000 and set(export.max_abs_diff) == {"similarities", "action_values", "contributions", "familiarity"}
     assert max(export.max_abs_diff.values()) < 1e-4  # a fixed bound, not the tolerance that widens near prototypes
 
 
