@@ -116,6 +116,7 @@ def wrap(
     vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file whose observation statistics join the graph.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing NAME.pwnet/ (only once the new one is complete and validated).")] = False,
+    minari_out: Annotated[str | None, typer.Option("--minari-out", metavar="DATASET_ID", help="Also save the collected black-box data (latents in the step infos) as this Minari dataset in the local Minari root.")] = None,
 ) -> None:
     """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
     _not_swapped("wrap", agent, manifest)
@@ -123,7 +124,8 @@ def wrap(
     def run_wrap() -> Any:
         from pwconvert.pipeline.wrap import wrap  # torch and friends: seconds of importing, interruptible like the rest
 
-        return wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=_show_progress(progress), vecnormalize=vecnormalize, force=force)
+        return wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=_show_progress(progress), vecnormalize=vecnormalize, force=force,
+                    minari_out=minari_out)
 
     result = _run(run_wrap)
     note_written(result.bundle)

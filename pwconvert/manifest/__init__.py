@@ -139,6 +139,9 @@ class DataSpec:
     epsilon: float = 0.0
     """Exploration while collecting (and in DAgger rounds): with this probability a step executes a uniform random action
     (seeded per episode); the label kept for training is always the black box's greedy action."""
+    minari: str | None = None
+    """An offline Minari dataset (an id in the local Minari root, or a directory) instead of live episodes: the black
+    box relabels every state; `episodes` or `steps` then take the first ones (None: all of them)."""
 
 
 @dataclass(frozen=True)
@@ -313,12 +316,14 @@ def parse_manifest(raw: Any, path: Path, lines: dict[tuple[Any, ...], int] | Non
     env = EnvSpec.from_json(raw["env"])
     data_raw = raw.get("data") or {}
     steps = data_raw.get("steps")
+    minari = data_raw.get("minari")
     data = DataSpec(
-        episodes=None if steps is not None else data_raw.get("episodes", DataSpec.episodes),
+        episodes=None if steps is not None else data_raw.get("episodes", None if minari else DataSpec.episodes),
         steps=steps,
         seed=data_raw.get("seed", DataSpec.seed),
         num_envs=data_raw.get("num_envs", DataSpec.num_envs),
         epsilon=float(data_raw.get("epsilon", DataSpec.epsilon)),
+        minari=minari,
     )
     actions = tuple(_parse_action(a, base) for a in raw["actions"])
     names = [p.name for a in actions for p in a.prototypes]

@@ -119,7 +119,7 @@ def _interrupts_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-class _ObsStore:
+class ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
     def __init__(self) -> None:
@@ -169,6 +169,9 @@ class Trajectories:
     executed: np.ndarray | None = None  # (N, ...) the actions env.step was given, when exploration replaced some
     explored: np.ndarray | None = None  # (N,) bool: the step executed a random action (epsilon > 0 only)
     epsilon: float = 0.0
+    rewards: np.ndarray | None = None  # (N,) float64: the reward of each step (for writing the data as a dataset)
+    final_obs: np.ndarray | None = None  # (E, *obs_shape): the observation after each episode's last step
+    episode_terminated: np.ndarray | None = None  # (E,) bool: ended by termination (not truncation or the budget)
 
     @property
     def taken(self) -> np.ndarray:
@@ -249,13 +252,15 @@ def run_episodes(
     width = min(num_envs, episodes) if episodes is not None else num_envs
     slots = [_Slot(make_env(spec)) for _ in range(width)]
     explore = _explorer(slots[0].env.action_space) if epsilon > 0 else None
-    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": []}
-    store = _ObsStore() if keep_obs else None
+    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": [], "rewards": []}
+    store = ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
     seeds: list[int] = []
     returns: list[float] = []
     lengths: list[int] = []
     complete: list[bool] = []
+    terminated_at: list[bool] = []
+    final: list[np.ndarray | None] = []
     collected = 0
 
     def start(slot: _Slot) -> bool:
@@ -270,11 +275,15 @@ def run_episodes(
         returns.append(0.0)
         lengths.append(0)
         complete.append(False)
+        terminated_at.append(False)
+        final.append(None)
         slot.obs, _ = _env_call(spec, slot, "reset", lambda: slot.env.reset(seed=seeds[-1]))
         return True
 
     def _finish(slot: _Slot) -> None:
         returns[slot.episode], lengths[slot.episode] = float(slot.total), slot.step
+        if keep_obs:
+            final[slot.episode] = np.asarray(slot.obs)
 
     active = [s for s in slots if start(s)]
     while active:
@@ -297,14 +306,15 @@ def run_episodes(
                 executed[i] = draws[i][1]
             rows["executed"].append(executed)
             rows["explored"].append(chosen)
-        still = []
+        still, step_rewards = [], []
         # Python ints for Discrete (what gymnasium expects), rows of the array for Box
         for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed):
             slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
             slot.step += 1
             slot.total += reward
+            step_rewards.append(float(reward))
             if terminated or truncated:
-                complete[slot.episode] = True
+                complete[slot.episode], terminated_at[slot.episode] = True, bool(terminated)
                 _finish(slot)
                 if progress is not None and episodes is not None:
                     progress.advance(1)
@@ -314,6 +324,7 @@ def run_episodes(
                 still.append(slot)
             else:
                 _finish(slot)  # cut by the step budget
+        rows["rewards"].append(np.array(step_rewards, np.float64))
         if progress is not None and steps is not None:
             progress.advance(len(active))
         active = still
@@ -335,6 +346,9 @@ def run_episodes(
         executed=np.concatenate(rows["executed"])[order] if explore is not None else None,
         explored=np.concatenate(rows["explored"])[order] if explore is not None else None,
         epsilon=float(epsilon),
+        rewards=np.concatenate(rows["rewards"])[order],
+        final_obs=np.stack(final) if keep_obs else None,
+        episode_terminated=np.array(terminated_at, bool),
     )
 
 
@@ -353,8 +367,11 @@ def random_policy(action_space: ActionSpace, seed: int) -> Policy:
 
 
 def replay_frame(spec: EnvSpec, data: Trajectories, row: int) -> np.ndarray | None:
-    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges."""
+    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges or the
+    episode's seed is not known (a negative seed: a stored dataset's episode reset without one)."""
     episode, step = int(data.episode[row]), int(data.step[row])
+    if data.episode_seeds[episode] < 0:
+        return None
     env = make_env(spec, render=True)
     try:
         obs, _ = env.reset(seed=int(data.episode_seeds[episode]))

@@ -3,8 +3,8 @@
 A data source yields whole episodes (or a step budget) of observations with the policy's actions and extras (the
 black box's latents and outputs), episode k seeded `seed + k`, large observations kept on disk (see
 pipeline.collect). The training data of `wrap` and `compare` comes from `data_source(manifest)`; a new backend (parallel
-processes, Ray actors, a stored dataset) is a class with `collect` and an entry in SOURCES (the names are the
-manifest's `data.backend` values to come: `local`, `ray`).
+processes, Ray actors) is a class with `collect` and an entry in SOURCES. `minari` is a stored dataset
+(pipeline.minari_data), chosen by `data.minari`: its states come from the dataset, relabelled by the black box.
 """
 
 from __future__ import annotations
@@ -37,13 +37,21 @@ class LiveEnv:
         return run_episodes(self.env, policy, seed=seed, episodes=episodes, steps=steps, num_envs=self.num_envs, progress=progress, epsilon=self.epsilon)
 
 
+def _minari(manifest: Manifest) -> DataSource:
+    from pwconvert.pipeline.minari_data import MinariSource
+
+    return MinariSource(manifest.data.minari, manifest.path, manifest.env)
+
+
 SOURCES: dict[str, Callable[[Manifest], DataSource]] = {
     "local": lambda manifest: LiveEnv(manifest.env, manifest.data.num_envs, manifest.data.epsilon),
+    "minari": _minari,
 }
 
 
-def data_source(manifest: Manifest, backend: str = "local") -> DataSource:
-    return SOURCES[backend](manifest)
+def data_source(manifest: Manifest, backend: str | None = None) -> DataSource:
+    """The manifest's source: `data.minari` when given, else the live environment (or `backend`, when named)."""
+    return SOURCES[backend or ("minari" if manifest.data.minari else "local")](manifest)
 
 
 def collect_black_box(black_box, manifest: Manifest, actions, show_progress: bool) -> Trajectories:

@@ -38,6 +38,7 @@ from pwconvert.pipeline.export import (
 )
 from pwconvert.pipeline.fidelity import on_policy
 from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
+from pwconvert.pipeline.minari_data import check_new_dataset, write_dataset
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
@@ -103,16 +104,20 @@ def wrap(
     show_progress: bool = False,
     vecnormalize: str | Path | None = None,
     force: bool = False,
+    minari_out: str | None = None,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
 
     An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
+    `minari_out`: once the bundle is written, the collected black-box data is also saved as this Minari dataset.
     """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
     if seed is not None:
         manifest = manifest.with_seed(seed)
     check_output(Path(out_dir), manifest.name, force)
+    if minari_out is not None:
+        check_new_dataset(minari_out)
     env = make_env(manifest.env)
     observation, action_space = spaces_of(env, manifest.env)
     renders = can_render(env)
@@ -195,6 +200,8 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
+    if minari_out is not None:
+        write_dataset(minari_out, data, manifest.env, f"pwconvert: the black-box data that {final.name} was trained on")
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings)
 
 
