@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
+from pwconvert.pipeline.envpool import PIXELS, SlotFailure, env_pool
 from pwconvert.pipeline.envs import make_env
 from pwconvert.pipeline.leftovers import remove_leftovers
 from pwconvert.progress import Progress
@@ -44,7 +44,7 @@ Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
 """obs batch (B, *obs_shape) -> (env actions (B, ...), per-row extras such as latents)."""
 
 
-ON_DISK_ELEMENTS = 4096
+ON_DISK_ELEMENTS = PIXELS
 """Observations with at least this many elements (pixels) are stored in a memory-mapped file."""
 EXPLORATION_STREAM = 0x65707369
 """Mixed into each episode's seed for its exploration draws, so they are a stream apart from the environment's."""
@@ -87,17 +87,6 @@ class Rows:
 def _close_and_remove(file, folder: Path) -> None:
     file.close()
     shutil.rmtree(folder, True)
-
-
-def _env_call(spec: EnvSpec, slot: _Slot, what: str, call: Callable[[], Any]) -> Any:
-    """`call()`, with an exception from the environment turned into a message saying where it happened."""
-    try:
-        return call()
-    except Exception as exc:  # noqa: BLE001 - any failure inside the user's environment
-        raise EnvironmentSpecError(
-            f"env '{spec.id}' raised {type(exc).__name__}: {exc} in {what} (episode {slot.episode}, step {slot.step}). "
-            "The environment failed, not pwconvert: fix the environment, its env.kwargs or env.wrappers, and run again."
-        ) from exc
 
 
 STORE_PREFIX = "pwconvert-obs-"
@@ -213,7 +202,7 @@ def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
 
 @dataclass
 class _Slot:
-    env: object
+    index: int  # the environment's place in the pool
     obs: np.ndarray | None = None  # as the env returned it
     episode: int = -1
     step: int = 0
@@ -242,16 +231,29 @@ def run_episodes(
     progress: Progress | None = None,
     keep_obs: bool = True,
     epsilon: float = 0.0,
+    processes: int | None = 1,
 ) -> Trajectories:
     """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call; with
-    `epsilon`, each step executes a seeded random action with that probability (the module's docstring)."""
+    `epsilon`, each step executes a seeded random action with that probability (the module's docstring).
+
+    `processes` steps the environments in that many worker processes (None: every core for pixel observations,
+    pipeline.envpool); the data is the same whatever it is."""
     if (episodes is None) == (steps is None):
         raise ValueError("give exactly one of episodes and steps")
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     width = min(num_envs, episodes) if episodes is not None else num_envs
-    slots = [_Slot(make_env(spec)) for _ in range(width)]
-    explore = _explorer(slots[0].env.action_space) if epsilon > 0 else None
+    pool = env_pool(spec, width, processes)
+    try:
+        return _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, epsilon)
+    finally:
+        pool.close()
+
+
+def _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, epsilon) -> Trajectories:
+    """run_episodes' loop on the pool's environments."""
+    slots = [_Slot(i) for i in range(width)]
+    explore = _explorer(pool.action_space) if epsilon > 0 else None
     rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": [], "rewards": []}
     store = ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
@@ -259,8 +261,7 @@ def run_episodes(
     returns: list[float] = []
     lengths: list[int] = []
     complete: list[bool] = []
-    terminated_at: list[bool] = []
-    final: list[np.ndarray | None] = []
+    terminated_at, final = [], []  # per episode: ended by termination; the observation after its last step
     collected = 0
 
     def start(slot: _Slot) -> bool:
@@ -277,7 +278,10 @@ def run_episodes(
         complete.append(False)
         terminated_at.append(False)
         final.append(None)
-        slot.obs, _ = _env_call(spec, slot, "reset", lambda: slot.env.reset(seed=seeds[-1]))
+        try:
+            slot.obs = pool.reset(slot.index, seeds[-1])
+        except SlotFailure as failure:
+            raise failure.error(spec, "reset", slot.episode, slot.step) from failure.__cause__
         return True
 
     def _finish(slot: _Slot) -> None:
@@ -308,8 +312,12 @@ def run_episodes(
             rows["explored"].append(chosen)
         still, step_rewards = [], []
         # Python ints for Discrete (what gymnasium expects), rows of the array for Box
-        for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed):
-            slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
+        moves = [(slot.index, action) for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed)]
+        try:
+            outcomes = pool.step(moves)
+        except SlotFailure as failure:
+            raise failure.error(spec, "step", slots[failure.index].episode, slots[failure.index].step) from failure.__cause__
+        for slot, (slot.obs, reward, terminated, truncated) in zip(active, outcomes):
             slot.step += 1
             slot.total += reward
             step_rewards.append(float(reward))
@@ -328,8 +336,6 @@ def run_episodes(
         if progress is not None and steps is not None:
             progress.advance(len(active))
         active = still
-    for slot in slots:
-        slot.env.close()
     episode = np.concatenate(rows["episode"])
     step = np.concatenate(rows["step"])
     order = np.lexsort((step, episode))

@@ -85,7 +85,8 @@ def dagger(
         for round_ in range(config.dagger + 1):
             seed = manifest.data.seed + SEED_OFFSET + round_ * ROUND_SEEDS
             visited = run_episodes(manifest.env, wrapper_policy(current.model, black_box, actions), seed=seed, episodes=per_round,
-                                   num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=manifest.data.epsilon)
+                                   num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=manifest.data.epsilon,
+                                   processes=manifest.data.processes)
             score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values)
             stats = visited.return_stats()
             result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})

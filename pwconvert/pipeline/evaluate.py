@@ -42,10 +42,12 @@ def evaluate_bundle(
     record: bool = True,
     show_progress: bool = False,
     epsilon: float | None = None,
+    processes: int | None = None,
 ) -> dict[str, Any]:
     """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate.
 
-    `epsilon` None: the exploration wrap evaluated the bundle with (0 for a bundle that records none)."""
+    `epsilon` None: the exploration wrap evaluated the bundle with (0 for a bundle that records none). `processes`:
+    worker processes stepping the environments (None: every core for pixel observations; the numbers are the same)."""
     path = Path(path)
     bundle = Bundle.load(path)
     if epsilon is None:
@@ -64,7 +66,7 @@ def evaluate_bundle(
     if black_box is not None:
         policy = labelled(policy, black_box, black_box.action_map(bundle.action_space))
     with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
-        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False, epsilon=epsilon)
+        ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False, epsilon=epsilon, processes=processes)
         result: dict[str, Any] = {
             "pwconvert_evaluation": EVALUATION_FORMAT,
             "bundle": bundle.meta["name"],
@@ -77,7 +79,7 @@ def evaluate_bundle(
             "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
         }
         if black_box is not None:
-            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar, epsilon))
+            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar, epsilon, processes))
     if record:
         meta = dict(bundle.meta)
         meta["metrics"] = {**meta["metrics"], "evaluate": result}
@@ -100,10 +102,11 @@ def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Pat
 
 def _against_black_box(
     agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress, epsilon: float = 0.0,
+    processes: int | None = None,
 ) -> dict[str, Any]:
     actions = black_box.action_map(bundle.action_space)
     theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False,
-                          epsilon=epsilon)
+                          epsilon=epsilon, processes=processes)
     metric = "accuracy" if bundle.action_space.discrete else "mse"
     digest = sha256_file(agent)
     return {
