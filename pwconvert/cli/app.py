@@ -117,6 +117,7 @@ def wrap(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing NAME.pwnet/ (only once the new one is complete and validated).")] = False,
     minari_out: Annotated[str | None, typer.Option("--minari-out", metavar="DATASET_ID", help="Also save the collected black-box data (latents in the step infos) as this Minari dataset in the local Minari root.")] = None,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", metavar="ADDRESS", help="The Ray cluster that data.backend: ray collects on (ray://host:10001, auto); default: a local Ray instance.")] = None,
 ) -> None:
     """Collect data with the black box, train the wrapper, export and validate NAME.pwnet/."""
     _not_swapped("wrap", agent, manifest)
@@ -125,7 +126,7 @@ def wrap(
         from pwconvert.pipeline.wrap import wrap  # torch and friends: seconds of importing, interruptible like the rest
 
         return wrap(agent, manifest, output, seed=seed, trust=trust_checkpoint, show_progress=_show_progress(progress), vecnormalize=vecnormalize, force=force,
-                    minari_out=minari_out)
+                    minari_out=minari_out, ray_address=ray_address)
 
     result = _run(run_wrap)
     note_written(result.bundle)

@@ -139,6 +139,13 @@ class DataSpec:
     epsilon: float = 0.0
     """Exploration while collecting (and in DAgger rounds): with this probability a step executes a uniform random action
     (seeded per episode); the label kept for training is always the black box's greedy action."""
+    processes: int | None = None
+    """Worker processes stepping the environments while collecting, in DAgger rounds and in the evaluation (None:
+    every core for pixel observations, one otherwise); the data is the same whatever it is."""
+    backend: str = "local"
+    """Where the episodes are collected: local (this machine, `processes` workers) or ray (Ray actors, sharded by seed)."""
+    ray_address: str | None = None
+    """For backend ray: the cluster's address (the CLI's --ray-address; None: a local Ray instance). Not a manifest key."""
     minari: str | None = None
     """An offline Minari dataset (an id in the local Minari root, or a directory) instead of live episodes: the black
     box relabels every state; `episodes` or `steps` then take the first ones (None: all of them)."""
@@ -317,12 +324,16 @@ def parse_manifest(raw: Any, path: Path, lines: dict[tuple[Any, ...], int] | Non
     data_raw = raw.get("data") or {}
     steps = data_raw.get("steps")
     minari = data_raw.get("minari")
+    if minari and data_raw.get("backend", "local") != "local":
+        raise ManifestError(f"{path}: data.minari reads a stored dataset in this process, so data.backend: {data_raw['backend']} does not apply; remove one of the two.")
     data = DataSpec(
         episodes=None if steps is not None else data_raw.get("episodes", None if minari else DataSpec.episodes),
         steps=steps,
         seed=data_raw.get("seed", DataSpec.seed),
         num_envs=data_raw.get("num_envs", DataSpec.num_envs),
         epsilon=float(data_raw.get("epsilon", DataSpec.epsilon)),
+        processes=data_raw.get("processes"),
+        backend=data_raw.get("backend", DataSpec.backend),
         minari=minari,
     )
     actions = tuple(_parse_action(a, base) for a in raw["actions"])

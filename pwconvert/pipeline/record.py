@@ -178,7 +178,7 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             "seed": manifest.data.seed,
             "num_envs": manifest.data.num_envs,
             "epsilon": manifest.data.epsilon,
-            "source": {"minari": manifest.data.minari} if manifest.data.minari else {"backend": "local"},
+            "source": {"minari": manifest.data.minari} if manifest.data.minari else {"backend": manifest.data.backend},
             "explored_share": float(data.explored.mean()) if data.explored is not None else 0.0,
             "distinct_episodes": data.distinct_episodes(),
             "warnings": list(run.warnings),

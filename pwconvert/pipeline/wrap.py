@@ -11,7 +11,7 @@ import contextlib
 import resource
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
-from pwconvert.errors import ValidationFailed
+from pwconvert.errors import ManifestError, ValidationFailed
 from pwconvert.explain.card import render_model_card
 from pwconvert.explain.pictures import prototype_sheet
 from pwconvert.explain.report import render_report
@@ -105,16 +105,22 @@ def wrap(
     vecnormalize: str | Path | None = None,
     force: bool = False,
     minari_out: str | None = None,
+    ray_address: str | None = None,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
 
     An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one.
     `minari_out`: once the bundle is written, the collected black-box data is also saved as this Minari dataset.
+    `ray_address`: the Ray cluster that `data.backend: ray` collects on (None: a local Ray instance).
     """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
     if seed is not None:
         manifest = manifest.with_seed(seed)
+    if ray_address is not None:
+        if manifest.data.backend != "ray":
+            raise ManifestError(f"{manifest.path}: --ray-address names a Ray cluster, but data.backend is {manifest.data.backend}: set data.backend: ray, or leave the option out.")
+        manifest = replace(manifest, data=replace(manifest.data, ray_address=ray_address))
     check_output(Path(out_dir), manifest.name, force)
     if minari_out is not None:
         check_new_dataset(minari_out)
@@ -240,9 +246,9 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
 
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
         ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,
-                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
+                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon, processes=manifest.data.processes)
         theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes,
-                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
+                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon, processes=manifest.data.processes)
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
