@@ -101,6 +101,8 @@ def test_wrap_from_a_dataset_agrees_with_the_agent_live(in_root: Path, tmp_path:
     # the dataset recorded its reset seeds, so a stored state replays to its frame
     data = _source_data(tmp_path)
     assert replay_frame(load_manifest(manifest).env, data, 40) is not None
+    data.episode_seeds[:] = -1  # a dataset reset without seeds: no replay, the picture is the observation view alone
+    assert replay_frame(load_manifest(manifest).env, data, 40) is None
 
 
 def _source_data(tmp_path: Path):
