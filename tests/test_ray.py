@@ -63,3 +63,16 @@ def test_ray_refuses_a_step_budget_and_a_dataset(tmp_path: Path) -> None:
     assert "give data.episodes instead of data.steps" in _exits_2(tmp_path / "a", {"steps": 200, "backend": "ray"})
     assert "remove one of the two" in _exits_2(tmp_path / "b", {"minari": "x/y-v0", "backend": "ray"})
     assert "set data.backend: ray" in _exits_2(tmp_path / "c", {"episodes": 2}, "--ray-address", "auto")
+
+
+def test_the_schema_lists_exactly_the_data_keys_and_backends() -> None:
+    import dataclasses
+    import json
+
+    from pwconvert.manifest import DataSpec
+    from pwconvert.pipeline.sources import SOURCES
+
+    data = json.loads((Path(__file__).parent.parent / "schemas" / "manifest.schema.json").read_text())["properties"]["data"]["properties"]
+    not_keys = {"ray_address"}  # set by the CLI's --ray-address
+    assert set(data) == {f.name for f in dataclasses.fields(DataSpec)} - not_keys
+    assert set(data["backend"]["enum"]) == set(SOURCES) - {"minari"}  # minari is chosen by data.minari
