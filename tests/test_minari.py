@@ -173,3 +173,33 @@ def test_the_schema_takes_data_minari(tmp_path: Path) -> None:
     with pytest.raises(Exception, match="minari"):
         load_manifest(quick_manifest(tmp_path / "b.yaml", data={"minari": 3}))
     assert yaml.safe_load((tmp_path / "m.yaml").read_text())["data"]["minari"] == "cartpole/noisy-v0"
+
+
+def test_without_the_environment_the_wrap_learns_from_the_dataset_alone(in_root: Path, tmp_path: Path) -> None:
+    """An env id that cannot be made here (it was registered while recording only): no DAgger, no evaluation, a warning."""
+    from pwconvert.pipeline.wrap import wrap
+    from pwconvert.runtime import Bundle
+
+    gone = "PWConvertGoneCartPole-v1"
+    gym.register(gone, entry_point="gymnasium.envs.classic_control.cartpole:CartPoleEnv", max_episode_steps=500)
+    try:
+        black_box, actions = _example_black_box(tmp_path)
+        env = minari.DataCollector(gym.make(gone))
+        for k in range(8):
+            obs, _ = env.reset(seed=k)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, _ = env.step(int(black_box.act(obs[None], actions)[0][0]))
+                done = terminated or truncated
+        env.create_dataset("gone/cartpole-v0")
+        env.close()
+    finally:
+        del gym.registry[gone]
+    manifest = quick_manifest(tmp_path / "m.yaml", env={"id": gone}, data={"minari": "gone/cartpole-v0"}, training={"prototype_size": 16, "seed": 0})
+    result = wrap(EXAMPLE_AGENT, manifest, tmp_path / "out")
+    assert result.validation.passed and result.evaluation is None and len(result.dagger) <= 1
+    assert any("cannot be made here" in w for w in result.warnings)
+    bundle = Bundle.load(result.bundle)
+    assert any("learns from data.minari alone" in w for w in bundle.meta["data"]["warnings"])
+    states = np.concatenate([e.observations[:-1] for e in minari.load_dataset("gone/cartpole-v0").iterate_episodes()])
+    assert np.mean(bundle.run(states)["action"] == black_box.act(states, actions)[0]) >= 0.95

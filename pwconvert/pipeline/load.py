@@ -51,13 +51,15 @@ def batchnorm_warnings(black_box: BlackBox, manifest: Manifest, data: Trajectori
     return [warning]
 
 
-def check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace) -> float:
-    """The agent must fit the environment, and the split must hold on real (random-policy) states."""
+def check_against_env(black_box: BlackBox, manifest: Manifest, observation: ObservationSpace, action_space: ActionSpace, states: np.ndarray | None = None) -> float:
+    """The agent must fit the environment, and the split must hold on real states: random-policy ones, or `states`
+    (a stored dataset's, where the environment cannot be run)."""
     check_spaces(black_box, observation, action_space, manifest.env.id)
     if black_box.output_size != action_space.size:
         raise AgentError(
             f"{black_box.path}: the agent's output ({black_box.split.latent if black_box.head is None else black_box.head.name}) has {black_box.output_size} values but "
             f"{manifest.env.id} has {action_space.size} actions. Check env.id, or name the right layer in agent.head."
         )
-    probe = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES)
-    return black_box.verify_split(probe.obs, manifest.env.id)
+    if states is None:
+        states = run_episodes(manifest.env, random_policy(action_space, manifest.data.seed), seed=manifest.data.seed + 900_000, steps=SPLIT_PROBE_STATES).obs
+    return black_box.verify_split(states, manifest.env.id)

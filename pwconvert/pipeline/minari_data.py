@@ -14,15 +14,16 @@ observations come back exactly.
 
 from __future__ import annotations
 
+import sys
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pwconvert.errors import ManifestError
-from pwconvert.manifest import EnvSpec
+from pwconvert.errors import EnvironmentSpecError, ManifestError
+from pwconvert.manifest import EnvSpec, Manifest
 from pwconvert.pipeline.collect import ObsStore, Policy, Trajectories
 from pwconvert.progress import Progress
 from pwconvert.spaces import ActionSpace, ObservationSpace
@@ -90,6 +91,38 @@ def check_spaces(dataset: Any, name: str, manifest: Path, env: EnvSpec, observat
         )
 
 
+def env_or_dataset(manifest: Manifest) -> tuple[Manifest, Any, list[str]]:
+    """The manifest's environment, made; or, where it cannot be made here and data.minari is given, the dataset in
+    its place (its spaces), with the DAgger rounds and the evaluation off, and the warning that says so."""
+    from pwconvert.pipeline.envs import make_env
+
+    try:
+        return manifest, make_env(manifest.env), []
+    except EnvironmentSpecError as exc:
+        if not manifest.data.minari:
+            raise
+        dataset = open_dataset(manifest.data.minari, manifest.path.parent, manifest)
+        warning = (
+            f"env '{manifest.env.id}' cannot be made here ({exc}), so this wrap learns from data.minari alone: no DAgger rounds, "
+            "no evaluation episodes, and prototype pictures from the observation view; install the environment to have them"
+        )
+        sys.stderr.write(f"pwconvert: warning: {warning}\n")
+        offline = replace(manifest, training=replace(manifest.training, dagger=0), evaluation=replace(manifest.evaluation, episodes=0))
+        return offline, dataset, [warning]
+
+
+def first_states(manifest: Manifest, count: int) -> np.ndarray:
+    """Up to `count` observations from the start of the manifest's dataset (the split check's states when offline)."""
+    dataset = open_dataset(manifest.data.minari, manifest.path.parent, manifest)
+    found, total = [], 0
+    for episode in dataset.iterate_episodes():
+        found.append(np.asarray(episode.observations[:-1])[: count - total])
+        total += len(found[-1])
+        if total >= count:
+            break
+    return np.concatenate(found)
+
+
 @dataclass(frozen=True)
 class MinariSource:
     """A stored Minari dataset, relabelled by the policy; `episodes` or `steps` take the first ones (None: all).
@@ -105,10 +138,14 @@ class MinariSource:
         from pwconvert.pipeline.envs import make_env, spaces_of
 
         dataset = open_dataset(self.name, self.manifest.parent, self.manifest)
-        built = make_env(self.env)
+        try:
+            built = make_env(self.env)
+        except EnvironmentSpecError:  # offline (env_or_dataset): the agent was checked against the dataset's spaces
+            built = dataset
         observation, action_space = spaces_of(built, self.env)
-        built.close()
-        check_spaces(dataset, self.name, self.manifest, self.env, observation, action_space)
+        if built is not dataset:
+            built.close()
+            check_spaces(dataset, self.name, self.manifest, self.env, observation, action_space)
         metadata = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
         store, parts, per_episode = ObsStore(), [], []
         collected = 0

@@ -29,7 +29,7 @@ from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.dagger import dagger
 from pwconvert.pipeline.diagnostics import data_warnings
-from pwconvert.pipeline.envs import can_render, make_env, spaces_of
+from pwconvert.pipeline.envs import can_render, spaces_of
 from pwconvert.pipeline.export import (
     ExportCheck,
     LatentProbe,
@@ -37,8 +37,8 @@ from pwconvert.pipeline.export import (
     export_policy,
 )
 from pwconvert.pipeline.fidelity import on_policy
-from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
-from pwconvert.pipeline.minari_data import check_new_dataset, write_dataset
+from pwconvert.pipeline.load import SPLIT_PROBE_STATES, batchnorm_warnings, check_against_env
+from pwconvert.pipeline.minari_data import check_new_dataset, env_or_dataset, first_states, write_dataset
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
@@ -124,21 +124,22 @@ def wrap(
     check_output(Path(out_dir), manifest.name, force)
     if minari_out is not None:
         check_new_dataset(minari_out)
-    env = make_env(manifest.env)
+    manifest, env, offline = env_or_dataset(manifest)  # offline: data.minari without the environment
     observation, action_space = spaces_of(env, manifest.env)
-    renders = can_render(env)
-    env.close()
+    renders = not offline and can_render(env)
+    if not offline:
+        env.close()
     check_manifest(manifest, observation, action_space)
 
     with stage("load"), status("loading the agent and checking the split", show_progress):
         black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize, env=manifest.env)
-        split_diff = check_against_env(black_box, manifest, observation, action_space)
+        split_diff = check_against_env(black_box, manifest, observation, action_space, first_states(manifest, SPLIT_PROBE_STATES) if offline else None)
     actions = black_box.action_map(action_space)
 
     with stage("collect"):
         data = collect_black_box(black_box, manifest, actions, show_progress)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
-    warnings = data_warnings(data, splits)
+    warnings = offline + data_warnings(data, splits)
     warnings += batchnorm_warnings(black_box, manifest, data, actions)
 
     with stage("select"):
