@@ -166,6 +166,11 @@ def test_wrap_writes_its_data_as_a_minari_dataset(in_root: Path, tmp_path: Path)
     assert again.exit_code == 2 and "already exists" in again.output and not (tmp_path / "out2").exists()
 
 
+def test_a_bad_output_id_is_refused_before_any_work(in_root: Path, tmp_path: Path) -> None:
+    text = _wrap_cli(tmp_path, {"episodes": 2}, "--minari-out", "not an id")
+    assert "--minari-out 'not an id' is not a Minari dataset id" in text
+
+
 def test_the_schema_takes_data_minari(tmp_path: Path) -> None:
     manifest = load_manifest(quick_manifest(tmp_path / "m.yaml", data={"minari": "cartpole/noisy-v0", "steps": 100}))
     assert manifest.data.minari == "cartpole/noisy-v0" and manifest.data.steps == 100 and manifest.data.episodes is None
