@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
+from pwconvert.pipeline.envpool import PIXELS, SlotFailure, env_pool
 from pwconvert.pipeline.envs import make_env
 from pwconvert.pipeline.leftovers import remove_leftovers
 from pwconvert.progress import Progress
@@ -44,7 +44,7 @@ Policy = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
 """obs batch (B, *obs_shape) -> (env actions (B, ...), per-row extras such as latents)."""
 
 
-ON_DISK_ELEMENTS = 4096
+ON_DISK_ELEMENTS = PIXELS
 """Observations with at least this many elements (pixels) are stored in a memory-mapped file."""
 EXPLORATION_STREAM = 0x65707369
 """Mixed into each episode's seed for its exploration draws, so they are a stream apart from the environment's."""
@@ -89,17 +89,6 @@ def _close_and_remove(file, folder: Path) -> None:
     shutil.rmtree(folder, True)
 
 
-def _env_call(spec: EnvSpec, slot: _Slot, what: str, call: Callable[[], Any]) -> Any:
-    """`call()`, with an exception from the environment turned into a message saying where it happened."""
-    try:
-        return call()
-    except Exception as exc:  # noqa: BLE001 - any failure inside the user's environment
-        raise EnvironmentSpecError(
-            f"env '{spec.id}' raised {type(exc).__name__}: {exc} in {what} (episode {slot.episode}, step {slot.step}). "
-            "The environment failed, not pwconvert: fix the environment, its env.kwargs or env.wrappers, and run again."
-        ) from exc
-
-
 STORE_PREFIX = "pwconvert-obs-"
 """Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
 
@@ -119,7 +108,7 @@ def _interrupts_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-class _ObsStore:
+class ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
     def __init__(self) -> None:
@@ -169,6 +158,9 @@ class Trajectories:
     executed: np.ndarray | None = None  # (N, ...) the actions env.step was given, when exploration replaced some
     explored: np.ndarray | None = None  # (N,) bool: the step executed a random action (epsilon > 0 only)
     epsilon: float = 0.0
+    rewards: np.ndarray | None = None  # (N,) float64: the reward of each step (for writing the data as a dataset)
+    final_obs: np.ndarray | None = None  # (E, *obs_shape): the observation after each episode's last step
+    episode_terminated: np.ndarray | None = None  # (E,) bool: ended by termination (not truncation or the budget)
 
     @property
     def taken(self) -> np.ndarray:
@@ -210,7 +202,7 @@ def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
 
 @dataclass
 class _Slot:
-    env: object
+    index: int  # the environment's place in the pool
     obs: np.ndarray | None = None  # as the env returned it
     episode: int = -1
     step: int = 0
@@ -239,23 +231,37 @@ def run_episodes(
     progress: Progress | None = None,
     keep_obs: bool = True,
     epsilon: float = 0.0,
+    processes: int | None = 1,
 ) -> Trajectories:
     """Run whole episodes (or until `steps` states), stepping up to `num_envs` environments per policy call; with
-    `epsilon`, each step executes a seeded random action with that probability (the module's docstring)."""
+    `epsilon`, each step executes a seeded random action with that probability (the module's docstring).
+
+    `processes` steps the environments in that many worker processes (None: every core for pixel observations,
+    pipeline.envpool); the data is the same whatever it is."""
     if (episodes is None) == (steps is None):
         raise ValueError("give exactly one of episodes and steps")
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
     width = min(num_envs, episodes) if episodes is not None else num_envs
-    slots = [_Slot(make_env(spec)) for _ in range(width)]
-    explore = _explorer(slots[0].env.action_space) if epsilon > 0 else None
-    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": []}
-    store = _ObsStore() if keep_obs else None
+    pool = env_pool(spec, width, processes)
+    try:
+        return _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, epsilon)
+    finally:
+        pool.close()
+
+
+def _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, epsilon) -> Trajectories:
+    """run_episodes' loop on the pool's environments."""
+    slots = [_Slot(i) for i in range(width)]
+    explore = _explorer(pool.action_space) if epsilon > 0 else None
+    rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": [], "rewards": []}
+    store = ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
     seeds: list[int] = []
     returns: list[float] = []
     lengths: list[int] = []
     complete: list[bool] = []
+    terminated_at, final = [], []  # per episode: ended by termination; the observation after its last step
     collected = 0
 
     def start(slot: _Slot) -> bool:
@@ -270,11 +276,18 @@ def run_episodes(
         returns.append(0.0)
         lengths.append(0)
         complete.append(False)
-        slot.obs, _ = _env_call(spec, slot, "reset", lambda: slot.env.reset(seed=seeds[-1]))
+        terminated_at.append(False)
+        final.append(None)
+        try:
+            slot.obs = pool.reset(slot.index, seeds[-1])
+        except SlotFailure as failure:
+            raise failure.error(spec, "reset", slot.episode, slot.step) from failure.__cause__
         return True
 
     def _finish(slot: _Slot) -> None:
         returns[slot.episode], lengths[slot.episode] = float(slot.total), slot.step
+        if keep_obs:
+            final[slot.episode] = np.asarray(slot.obs)
 
     active = [s for s in slots if start(s)]
     while active:
@@ -297,14 +310,19 @@ def run_episodes(
                 executed[i] = draws[i][1]
             rows["executed"].append(executed)
             rows["explored"].append(chosen)
-        still = []
+        still, step_rewards = [], []
         # Python ints for Discrete (what gymnasium expects), rows of the array for Box
-        for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed):
-            slot.obs, reward, terminated, truncated, _ = _env_call(spec, slot, "step", lambda: slot.env.step(action))  # noqa: B023 - called at once
+        moves = [(slot.index, action) for slot, action in zip(active, executed.tolist() if executed.ndim == 1 else executed)]
+        try:
+            outcomes = pool.step(moves)
+        except SlotFailure as failure:
+            raise failure.error(spec, "step", slots[failure.index].episode, slots[failure.index].step) from failure.__cause__
+        for slot, (slot.obs, reward, terminated, truncated) in zip(active, outcomes):
             slot.step += 1
             slot.total += reward
+            step_rewards.append(float(reward))
             if terminated or truncated:
-                complete[slot.episode] = True
+                complete[slot.episode], terminated_at[slot.episode] = True, bool(terminated)
                 _finish(slot)
                 if progress is not None and episodes is not None:
                     progress.advance(1)
@@ -314,11 +332,10 @@ def run_episodes(
                 still.append(slot)
             else:
                 _finish(slot)  # cut by the step budget
+        rows["rewards"].append(np.array(step_rewards, np.float64))
         if progress is not None and steps is not None:
             progress.advance(len(active))
         active = still
-    for slot in slots:
-        slot.env.close()
     episode = np.concatenate(rows["episode"])
     step = np.concatenate(rows["step"])
     order = np.lexsort((step, episode))
@@ -335,6 +352,9 @@ def run_episodes(
         executed=np.concatenate(rows["executed"])[order] if explore is not None else None,
         explored=np.concatenate(rows["explored"])[order] if explore is not None else None,
         epsilon=float(epsilon),
+        rewards=np.concatenate(rows["rewards"])[order],
+        final_obs=np.stack(final) if keep_obs else None,
+        episode_terminated=np.array(terminated_at, bool),
     )
 
 
@@ -353,15 +373,19 @@ def random_policy(action_space: ActionSpace, seed: int) -> Policy:
 
 
 def replay_frame(spec: EnvSpec, data: Trajectories, row: int) -> np.ndarray | None:
-    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges."""
+    """The rendered frame of state `row`, by replaying its episode's actions; None if the replay diverges or the
+    episode's seed is not known."""
     frames = replay_frames(spec, data, row, (0,))
     return None if frames is None else frames.get(0)
 
 
 def replay_frames(spec: EnvSpec, data: Trajectories, row: int, offsets: tuple[int, ...]) -> dict[int, np.ndarray] | None:
     """Rendered frames `offset` steps from state `row` (those inside its episode), by one replay of the episode's
-    actions; None if the replay diverges from the recorded state."""
+    actions; None if the replay diverges from the recorded state or the episode's seed is not known (a negative
+    seed: a stored dataset's episode reset without one)."""
     episode, step = int(data.episode[row]), int(data.step[row])
+    if data.episode_seeds[episode] < 0:
+        return None
     actions = data.taken[data.episode == episode]  # rows are in step order
     wanted = {step + k: k for k in offsets if 0 <= step + k < len(actions)}
     frames: dict[int, np.ndarray] = {}

@@ -11,7 +11,7 @@ import contextlib
 import resource
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ import onnxruntime
 
 from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
-from pwconvert.errors import ValidationFailed
+from pwconvert.errors import ManifestError, ValidationFailed
 from pwconvert.explain.card import render_model_card
 from pwconvert.explain.pictures import CARD_WIDTH, prototype_sheet
 from pwconvert.explain.report import render_report
@@ -30,7 +30,7 @@ from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.dagger import dagger
 from pwconvert.pipeline.diagnostics import data_warnings, prototype_clarity, tell
-from pwconvert.pipeline.envs import can_render, make_env, spaces_of
+from pwconvert.pipeline.envs import can_render, spaces_of
 from pwconvert.pipeline.export import (
     ExportCheck,
     LatentProbe,
@@ -38,7 +38,8 @@ from pwconvert.pipeline.export import (
     export_policy,
 )
 from pwconvert.pipeline.fidelity import on_policy
-from pwconvert.pipeline.load import batchnorm_warnings, check_against_env
+from pwconvert.pipeline.load import SPLIT_PROBE_STATES, batchnorm_warnings, check_against_env
+from pwconvert.pipeline.minari_data import check_new_dataset, env_or_dataset, first_states, write_dataset
 from pwconvert.pipeline.model import ExportedPolicy
 from pwconvert.pipeline.package import BundleContents, check_output, write_bundle
 from pwconvert.pipeline.record import WrapRun, bundle_meta, graph_metadata, test_vectors, weight_tensors
@@ -109,32 +110,43 @@ def wrap(
     vecnormalize: str | Path | None = None,
     force: bool = False,
     repin: bool = False,
+    minari_out: str | None = None,
+    ray_address: str | None = None,
 ) -> WrapResult:
     """Run the whole conversion; raise a PWConvertError (and write nothing) if any step fails.
 
     An existing bundle at the output path is replaced only with `force`, and only by a complete, validated one;
     a prototype whose manifest `sha256` pin differs from its chosen state fails the wrap unless `repin`.
+    `minari_out`: once the bundle is written, the collected black-box data is also saved as this Minari dataset.
+    `ray_address`: the Ray cluster that `data.backend: ray` collects on (None: a local Ray instance).
     """
     stage = _Stages()
     manifest = load_manifest(manifest_path)
     if seed is not None:
         manifest = manifest.with_seed(seed)
+    if ray_address is not None:
+        if manifest.data.backend != "ray":
+            raise ManifestError(f"{manifest.path}: --ray-address names a Ray cluster, but data.backend is {manifest.data.backend}: set data.backend: ray, or leave the option out.")
+        manifest = replace(manifest, data=replace(manifest.data, ray_address=ray_address))
     check_output(Path(out_dir), manifest.name, force)
-    env = make_env(manifest.env)
+    if minari_out is not None:
+        check_new_dataset(minari_out)
+    manifest, env, offline = env_or_dataset(manifest)  # offline: data.minari without the environment
     observation, action_space = spaces_of(env, manifest.env)
-    renders = can_render(env)
-    env.close()
+    renders = not offline and can_render(env)
+    if not offline:
+        env.close()
     check_manifest(manifest, observation, action_space)
 
     with stage("load"), status("loading the agent and checking the split", show_progress):
         black_box = load_black_box(agent, manifest.agent, observation, trust, vecnormalize, env=manifest.env)
-        split_diff = check_against_env(black_box, manifest, observation, action_space)
+        split_diff = check_against_env(black_box, manifest, observation, action_space, first_states(manifest, SPLIT_PROBE_STATES) if offline else None)
     actions = black_box.action_map(action_space)
 
     with stage("collect"):
         data = collect_black_box(black_box, manifest, actions, show_progress)
     splits = split_rows(data.episode, manifest.training.holdout, manifest.training.validation, manifest.training.seed)
-    warnings = data_warnings(data, splits)
+    warnings = offline + data_warnings(data, splits)
     warnings += batchnorm_warnings(black_box, manifest, data, actions)
 
     with stage("select"):
@@ -215,6 +227,8 @@ def wrap(
         final = write_bundle(Path(out_dir), contents, check=gate, force=force)
     stage.seconds["bundle"] -= stage.seconds.get("validate", 0.0)
     reports[-1].path = final
+    if minari_out is not None:
+        write_dataset(minari_out, data, manifest.env, f"pwconvert: the black-box data that {final.name} was trained on")
     return WrapResult(final, trained.metric, trained.fidelity, evaluation, export_check, reports[-1], stage.seconds, stage.peak_rss_mb, rounds.rounds, warnings, said)
 
 
@@ -253,9 +267,9 @@ def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: Acti
 
     with Progress("evaluating", total=2 * spec.episodes, enabled=show_progress) as bar:
         ours = run_episodes(manifest.env, labelled(ours_policy, black_box, actions), seed=spec.seed, episodes=spec.episodes,
-                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
+                            num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon, processes=manifest.data.processes)
         theirs = run_episodes(manifest.env, lambda obs: black_box.act(obs, actions), seed=spec.seed, episodes=spec.episodes,
-                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon)
+                              num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=spec.epsilon, processes=manifest.data.processes)
     return {
         "episodes": spec.episodes,
         "seed": spec.seed,
