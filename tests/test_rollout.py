@@ -5,8 +5,9 @@ import pytest
 
 from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
-from pwconvert.pipeline.collect import random_policy, replay_frame, run_episodes
+from pwconvert.pipeline.collect import random_policy, run_episodes
 from pwconvert.pipeline.envs import make_env, spaces_of
+from pwconvert.pipeline.replay import replay_frame
 
 CARTPOLE = EnvSpec("CartPole-v1")
 

@@ -12,7 +12,8 @@ from PIL import Image, ImageDraw, ImageFont
 from pwconvert.errors import ManifestError
 from pwconvert.explain.pictures import wrap_text
 from pwconvert.manifest import EnvSpec, Manifest
-from pwconvert.pipeline.collect import Trajectories, replay_frames
+from pwconvert.pipeline.collect import Trajectories
+from pwconvert.pipeline.replay import replay_frames
 from pwconvert.pipeline.select import PrototypeChoice
 from pwconvert.spaces import ObservationSpace
 
