@@ -33,7 +33,9 @@ def _contents(example_meta: dict) -> BundleContents:
         test_vectors={"obs": np.zeros((1, 4), np.float32)},
         images={**{p["image"]: Image.new("RGB", (4, 4)) for p in meta["prototypes"]}, "sheet.png": Image.new("RGB", (8, 8))},
         arrays={p["state"]: np.zeros(4, np.float32) for p in meta["prototypes"]},
-        documents={"README.md": lambda m: f"# {m['name']}\n", "report.html": lambda m: "<html></html>"},
+        documents={"README.md": lambda m: f"# {m['name']}\n", "report.html": lambda m: "<html></html>", "viewer.html": lambda m: "<html></html>",
+                   "results.json": lambda m: "{}\n"},
+        files={"replay.mp4": b"\x00\x00\x00\x18ftypisom"},
     )
 
 
@@ -48,8 +50,10 @@ def test_writes_every_file_with_its_hash(tmp_path: Path, example_meta: dict) -> 
     meta = json.loads((final / "bundle.json").read_text())
     assert meta["files"] == file_hashes(final)
     assert set(meta["files"]) == {"model.onnx", "weights.safetensors", "test_vectors.npz", "README.md", "report.html", "sheet.png",
+                                  "viewer.html", "results.json", "replay.mp4",
                                   *(p["image"] for p in meta["prototypes"]), *(p["state"] for p in meta["prototypes"])}
     assert meta["files"]["model.onnx"] == sha256_file(final / "model.onnx")
+    assert (final / "replay.mp4").read_bytes() == b"\x00\x00\x00\x18ftypisom"  # binary files as given
     assert [p.name for p in tmp_path.iterdir()] == ["demo.pwnet"]  # no staging directory left behind
     assert (final.stat().st_mode & 0o777) != 0o700  # not mkdtemp's private mode
 

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import math
-import os
 import re
-import shutil
-import subprocess
 from pathlib import Path
 
+import browser
 import numpy as np
 import pytest
 from conftest import EXAMPLE_AGENT, LUNARLANDER
@@ -21,8 +19,6 @@ from pwconvert.pipeline.collect import run_episodes
 from pwconvert.runtime import Bundle
 
 runner = CliRunner()
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync"]
 
 
 def test_every_bundle_holds_a_sheet_a_card_and_a_report(example_wrap) -> None:
@@ -39,28 +35,12 @@ def test_every_bundle_holds_a_sheet_a_card_and_a_report(example_wrap) -> None:
         assert proto["name"] in report
 
 
-def _chromium() -> str | None:
-    found = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
-    if found is None and os.environ.get("PWCONVERT_REQUIRE_BROWSER"):
-        pytest.fail("chromium is required here (PWCONVERT_REQUIRE_BROWSER is set) but was not found")
-    return found
-
-
 def test_report_renders_in_a_headless_browser(example_wrap, tmp_path: Path) -> None:
-    chromium = _chromium()
-    if chromium is None:
-        pytest.skip("no chromium on this machine (CI installs Debian's; .ci/run sets PWCONVERT_REQUIRE_BROWSER)")
     page = (example_wrap.bundle / "report.html").as_uri()
-    dom = subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile-dom'}", "--virtual-time-budget=5000", "--dump-dom", page],
-                         capture_output=True, text=True, timeout=60, check=True).stdout
     images = len(Bundle.load(example_wrap.bundle).meta["prototypes"]) + 1
-    assert f'data-images="{images}/{images}"' in dom, dom[:300]  # every image decoded
-    artifacts = Path(os.environ.get("PWCONVERT_TEST_ARTIFACTS", tmp_path))
-    artifacts.mkdir(parents=True, exist_ok=True)
-    shot = artifacts / "report.png"
-    subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile-shot'}", "--window-size=1200,1800", f"--screenshot={shot}", page],
-                   capture_output=True, timeout=60, check=True)
-    picture = np.asarray(Image.open(shot).convert("L"))
+    shown = browser.dom(page, tmp_path / "profile-dom")
+    assert f'data-images="{images}/{images}"' in shown, shown[:300]  # every image decoded
+    picture = browser.screenshot(page, "report.png", tmp_path / "profile-shot")
     assert picture.shape == (1800, 1200) and picture.std() > 10  # a rendered page, not a blank one
 
 

@@ -223,6 +223,7 @@ FIGURES: list[Figure] = [
       J(RESULTS, "wrap/cartpole/evaluation/pwnet/mean"), J(RESULTS, "wrap/cartpole/evaluation/black_box/mean"), J(RESULTS, "wrap/cartpole/wall_seconds")),
     # Settings the prose states, checked against the code that defines them
     F("has not improved by {:.1%} for `patience: 15` epochs", Const("pwconvert/pipeline/train.py", "IMPROVEMENT")),
+    F("from the evaluation seed, for at most\n{} steps (`REPLAY_STEPS`", Const("pwconvert/explain/replay.py", "REPLAY_STEPS")),
     F("the black box values the bundle's action within {:.0%} of its best action's value", Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE")),
     F("accuracy may fall {} below it, judged by the fresh accuracy's 99.9% upper confidence bound", Const("pwconvert/pipeline/validate.py", "ACCURACY_DROP")),
     F("calibrated on the held-out episodes at its {:.1%} quantile so that at most {:.0%} of new in-distribution states are flagged",

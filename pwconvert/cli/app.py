@@ -300,13 +300,13 @@ def _json_object(text: str | None, option: str) -> dict[str, Any] | None:
 def explain(
     bundle: Annotated[Path, typer.Argument(help="A NAME.pwnet directory.")],
     obs: Annotated[Path | None, typer.Argument(help="One observation saved with numpy.save (.npy).")] = None,
-    episode: Annotated[bool, typer.Option("--episode", help="Run one episode in the bundle's environment and write an animated GIF.")] = False,
+    episode: Annotated[bool, typer.Option("--episode", help="Run one episode in the bundle's environment and write a replay: MP4, or GIF for a .gif name.")] = False,
     seed: Annotated[int, typer.Option(help="--episode: the episode's reset seed.")] = 0,
     max_steps: Annotated[int | None, typer.Option(min=1, help="--episode: stop after this many steps.")] = None,
-    output: Annotated[Path | None, typer.Option("-o", "--output", help="Picture to write (default explanation.png, or episode.gif with --episode).")] = None,
-    progress: Annotated[bool, typer.Option(help="--episode: show the steps and the GIF encoding as they go.")] = True,
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Picture to write (default explanation.png; with --episode, episode.mp4, or a .gif name).")] = None,
+    progress: Annotated[bool, typer.Option(help="--episode: show the steps and the encoding as they go.")] = True,
 ) -> None:
-    """Why the bundle acts as it does: a table and a picture for one state, or an animated replay of an episode."""
+    """Why the bundle acts as it does: a table and a picture for one state, or a replay of an episode (MP4 or GIF)."""
     from pwconvert.errors import BundleError
     from pwconvert.explain.local import explain_state, replay_episode
 
@@ -314,7 +314,7 @@ def explain(
         _fail(BundleError("give either an observation file or --episode (not both, not neither)."))
     if episode:
         show = _show_progress(progress)
-        replay = _run(lambda: replay_episode(bundle, output or Path("episode.gif"), seed=seed, max_steps=max_steps, show_progress=show))
+        replay = _run(lambda: replay_episode(bundle, output or Path("episode.mp4"), seed=seed, max_steps=max_steps, show_progress=show))
         flagged = f", {100 * replay.unfamiliar_rate:.1f}% of the states unfamiliar" if replay.unfamiliar_rate is not None else ""
         out.print(f"episode (seed {seed}): {replay.steps} steps, return {replay.episode_return:.2f}{flagged}; wrote {replay.path}", highlight=False)
         return

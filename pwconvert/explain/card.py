@@ -6,6 +6,7 @@ picture and weight, how closely the wrapper follows the black box, and how to ru
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -39,6 +40,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         header["metrics"].insert(0, {"name": f"{metric} vs black box (states the bundle visits)", "value": round(fid["on_policy"], 6)})
     if evaluation.get("pwnet"):
         header["metrics"].append({"name": f"mean episode reward ({evaluation['episodes']} episodes)", "value": round(evaluation["pwnet"]["mean"], 4)})
+    header["model-index"] = model_index(meta)
     discrete = meta["action_space"]["type"] == "discrete"
     rule = (
         "For each action, a' = Σ W' · similarity to that action's prototypes; the agent takes the action with the largest a'."
@@ -65,6 +67,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
         "The same, with fidelity and reward, as one page: [report.html](report.html).",
         "",
+        *replay_lines(meta),
         "| # | action | prototype | W' | how chosen |",
         "|---|---|---|---|---|",
     ]
@@ -130,6 +133,60 @@ def render_model_card(meta: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _reward_text(stats: dict[str, Any]) -> str:
+    """`500.00 +/- 0.00`: mean and standard deviation, the form the Hugging Face RL leaderboard parses."""
+    return f"{stats['mean']:.2f} +/- {stats['std']:.2f}" if "std" in stats else f"{stats['mean']:.2f}"
+
+
+def model_index(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The Hugging Face `model-index`: one reinforcement-learning result on the env id, with the bundle's reward
+    (wrap's evaluation episodes), the black box's on the same seeds, and the fidelity to the black box."""
+    fid, evaluation, env_id = meta["metrics"]["fidelity"], meta["metrics"].get("evaluation") or {}, meta["env"]["id"]
+    metric = fid["metric"]
+    metrics = []
+    if evaluation.get("pwnet"):
+        metrics.append({"type": "mean_reward", "value": _reward_text(evaluation["pwnet"]), "name": "mean_reward", "verified": False})
+    if evaluation.get("black_box"):
+        metrics.append({"type": "mean_reward", "value": _reward_text(evaluation["black_box"]), "name": "mean_reward of the black box (same seeds)", "verified": False})
+    if "on_policy" in fid:
+        metrics.append({"type": metric, "value": round(fid["on_policy"], 6), "name": f"fidelity: {metric} vs the black box on the states the bundle visits", "verified": False})
+    metrics.append({"type": metric, "value": round(fid["test"], 6), "name": f"fidelity: {metric} vs the black box on held-out episodes", "verified": False})
+    task = {"type": "reinforcement-learning", "name": "reinforcement-learning"}
+    return [{"name": meta["name"], "results": [{"task": task, "dataset": {"name": env_id, "type": env_id}, "metrics": metrics}]}]
+
+
+def render_results(meta: dict[str, Any]) -> str:
+    """`results.json` as RL Baselines3 Zoo writes it beside an agent (mean_reward, std_reward, n_eval_episodes,
+    is_deterministic), from wrap's evaluation episodes, with the black box's reward and the fidelity added."""
+    fid, evaluation = meta["metrics"]["fidelity"], meta["metrics"].get("evaluation") or {}
+    ours, theirs = evaluation.get("pwnet") or {}, evaluation.get("black_box") or {}
+    results = {
+        "env_id": meta["env"]["id"],
+        "mean_reward": ours.get("mean"),
+        "std_reward": ours.get("std"),
+        "n_eval_episodes": ours.get("episodes"),
+        "is_deterministic": not evaluation.get("epsilon") if evaluation else None,
+        "eval_seed": evaluation.get("seed"),
+        "black_box": {"mean_reward": theirs.get("mean"), "std_reward": theirs.get("std"), "n_eval_episodes": theirs.get("episodes")},
+        "fidelity": {"metric": fid["metric"], "on_policy": fid.get("on_policy"), "held_out": fid["test"]},
+    }
+    return json.dumps(results, indent=2) + "\n"
+
+
+def replay_lines(meta: dict[str, Any]) -> list[str]:
+    """The recorded episode, where the bundle carries one: the interactive viewer and the movie."""
+    replay = meta.get("replay")
+    if not replay:
+        return []
+    ending = "until the episode ended" if replay["ended"] else f"its first {replay['steps']} steps"
+    return [
+        f"**Watch it decide.** One episode (seed {replay['seed']}, {ending}, return {replay['return']:.2f}), step by step with "
+        f"the action, the similarity to every prototype and the familiarity flag: [{replay['viewer']}]({replay['viewer']}) "
+        f"(interactive, works offline) and [{replay['movie']}]({replay['movie']}).",
+        "",
+    ]
 
 
 def exploration_text(meta: dict[str, Any]) -> str:

@@ -5,7 +5,6 @@ Both read the decision off the exported graph through `pwconvert.runtime` (the s
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,57 +59,29 @@ class Replay:
 
 
 def replay_episode(bundle_path: Path, out: Path, seed: int = 0, max_steps: int | None = None, show_progress: bool = False) -> Replay:
-    """Run the bundle for one episode in its environment and write an animated GIF, one frame per step.
+    """Run the bundle for one episode in its environment and write a movie (MP4 or GIF, by `out`'s suffix), one
+    frame per step: the scene, the action and the similarity bars.
 
     With `show_progress`, a bar counts the steps (up to `max_steps` or the environment's time limit) and then the
-    frames encoded (most of the time goes to the GIF's palette quantisation). The GIF is written beside `out` and
-    renamed over it, so an interrupted replay leaves no half-written picture.
+    frames encoded.
     """
-    import os
-
-    from pwconvert.manifest import EnvSpec
-    from pwconvert.pipeline.envs import can_render, make_env
+    from pwconvert.explain.episode import Episode
+    from pwconvert.explain.movie import movie_format, write_movie
     from pwconvert.progress import Progress
 
+    kind = movie_format(out)
     bundle = Bundle.load(bundle_path)
-    spec = EnvSpec.from_json(bundle.meta["env"])
-    env = make_env(spec, render=True)
-    if not can_render(env):
-        raise BundleError(f"{spec.id} cannot render rgb_array frames, so there is no episode to show.")
+    episode = Episode(bundle, EnvSpec.from_json(bundle.meta["env"]), seed, max_steps)
     top = max_similarity_of(bundle.meta["model"]["similarity_eps"])
-    limits = [n for n in (max_steps, getattr(env.spec, "max_episode_steps", None)) if n is not None]
     frames, flags, total = [], [], 0.0
-    obs, _ = env.reset(seed=seed)
-    try:
-        with Progress("episode", total=min(limits) if limits else None, enabled=show_progress) as bar:
-            while max_steps is None or len(frames) < max_steps:
-                why = bundle.explain(obs)
-                frames.append(episode_frame(env.render(), why, len(frames), top))
-                flags.append(bool(why.unfamiliar))
-                obs, reward, terminated, truncated, _ = env.step(why.action)
-                total += float(reward)
-                bar.advance(1, status=f"return {total:.2f}")
-                if terminated or truncated:
-                    break
-            bar.finish()
-    finally:
-        env.close()
-    fps = int(env.metadata.get("render_fps") or 30)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.with_name(f".{out.name}.partial")
-    try:
-        with Progress("writing GIF", total=len(frames), enabled=show_progress) as bar:
-
-            def counted(rest: list) -> Iterator:  # PIL encodes each frame as it takes it from append_images
-                bar.advance(1)
-                for frame in rest:
-                    yield frame
-                    bar.advance(1)
-
-            rest = counted(frames[1:]) if show_progress else frames[1:]
-            frames[0].save(staging, format="GIF", save_all=True, append_images=rest, duration=max(20, round(1000 / fps)), loop=0, optimize=False)
-        os.replace(staging, out)
-    finally:
-        staging.unlink(missing_ok=True)
+    with Progress("episode", total=episode.limit, enabled=show_progress) as bar:
+        for step in episode:
+            frames.append(episode_frame(step.scene, step.why, step.index, top))
+            flags.append(bool(step.why.unfamiliar))
+            total += step.reward
+            bar.advance(1, status=f"return {total:.2f}")
+        bar.finish()
+    with Progress(f"writing {kind[1:].upper()}", total=len(frames), enabled=show_progress) as bar:
+        write_movie(frames, out, episode.fps, lambda: bar.advance(1))
     rate = float(np.mean(flags)) if bundle.familiarity_threshold is not None else None
     return Replay(out, len(frames), total, rate)

@@ -7,6 +7,7 @@ Pillow only: no plotting library, no display.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -16,18 +17,23 @@ from PIL import Image, ImageDraw, ImageFont
 from pwconvert.runtime import Explanation, Prototype
 
 CARD_WIDTH = 240
+FRAME_WIDTH = 480
+"""Width of a replay frame (the scene above the similarity bars)."""
 POSITIVE = "#1f77b4"
 NEGATIVE = "#d62728"
 INK = "#222222"
 MUTED = "#666666"
 
 
+@functools.cache  # a few sizes, each loaded once rather than for every text of every replay frame
 def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     return ImageFont.load_default(size=size)
 
 
 def thumbnail(image: Image.Image, width: int) -> Image.Image:
     """`image` scaled to `width` pixels wide, aspect kept."""
+    if image.width == width:
+        return image.convert("RGB")
     height = max(1, round(image.height * width / image.width))
     return image.convert("RGB").resize((width, height), Image.LANCZOS)
 
@@ -114,7 +120,7 @@ def explanation_picture(why: Explanation, state_view: Image.Image, max_similarit
     return picture
 
 
-def episode_frame(frame: np.ndarray, why: Explanation, step: int, max_similarity: float, width: int = 480) -> Image.Image:
+def episode_frame(frame: np.ndarray, why: Explanation, step: int, max_similarity: float, width: int = FRAME_WIDTH) -> Image.Image:
     """One frame of an episode replay: the rendered scene, the action taken and the similarity bars."""
     scene = thumbnail(Image.fromarray(frame), width)
     bars = similarity_bars(why, width, max_similarity, why.deciding)

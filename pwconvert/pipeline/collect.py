@@ -188,12 +188,13 @@ class Trajectories:
         return len(self.actions)
 
     def return_stats(self) -> dict[str, float] | None:
-        """Mean and standard error of the return over complete episodes (None if none completed)."""
+        """Mean, standard error and standard deviation of the return over the complete episodes, and how many there
+        were (None if none completed): the standard error for comparisons, the deviation for RL Zoo's results.json."""
         returns = self.episode_returns[self.episode_complete]
         if len(returns) == 0:
             return None
-        se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
-        return {"mean": float(np.mean(returns)), "se": se}
+        std = float(np.std(returns, ddof=1)) if len(returns) > 1 else 0.0
+        return {"mean": float(np.mean(returns)), "se": std / float(np.sqrt(len(returns))), "std": std, "episodes": int(len(returns))}
 
 
 def labelled(policy: Policy, black_box: object, actions: object) -> Policy:

@@ -25,7 +25,7 @@ from safetensors.numpy import save_file
 
 from pwconvert.errors import BundleError
 from pwconvert.pipeline.leftovers import remove_leftovers
-from pwconvert.runtime.integrity import BUNDLE_JSON, MODEL, MODEL_CARD, REPORT, SHEET, TEST_VECTORS, WEIGHTS, file_hashes, integrity, meta_text
+from pwconvert.runtime.integrity import BUNDLE_JSON, MODEL, MODEL_CARD, REPORT, RESULTS, SHEET, TEST_VECTORS, WEIGHTS, file_hashes, integrity, meta_text
 from pwconvert.schema_validation import schema_errors
 
 
@@ -49,7 +49,9 @@ class BundleContents:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     """Relative path -> array saved as .npy (prototype states)."""
     documents: dict[str, Callable[[dict[str, Any]], str]] = field(default_factory=dict)
-    """Relative path -> renders the text file (model card, report) from the final bundle.json content."""
+    """Relative path -> renders the text file (model card, report, viewer) from the final bundle.json content."""
+    files: dict[str, bytes] = field(default_factory=dict)
+    """Relative path -> bytes written as they are (the replay movie)."""
 
 
 def check_output(out_dir: Path, name: str, force: bool) -> Path:
@@ -90,6 +92,8 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
         for rel, array in contents.arrays.items():
             (staging / rel).parent.mkdir(parents=True, exist_ok=True)
             np.save(staging / rel, array, allow_pickle=False)
+        for rel, data in contents.files.items():
+            (staging / rel).write_bytes(data)
         meta = dict(contents.meta)
         for rel, render in contents.documents.items():
             (staging / rel).write_text(render(meta))
@@ -110,19 +114,20 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
 
 
 def refresh(path: Path, meta: dict[str, Any]) -> None:
-    """Replace a bundle's bundle.json with `meta`, re-render its model card and report, and re-hash every file.
+    """Replace a bundle's bundle.json with `meta`, re-render its model card, results.json and report, and re-hash every file (the
+    viewer and the replay show the recorded episode, not the metrics, and stay as they are).
 
     Used to record new metrics (pwconvert evaluate). Each file is written beside its target and renamed over it,
     so a reader sees the old file or the new one, never half of one.
     """
-    from pwconvert.explain.card import render_model_card
+    from pwconvert.explain.card import render_model_card, render_results
     from pwconvert.explain.report import render_report
 
     meta = dict(meta)
     meta.pop("files", None)
     meta.pop("integrity", None)
     images = {rel: Image.open(path / rel) for rel in [*(p["image"] for p in meta["prototypes"]), SHEET]}
-    for rel, text in ((MODEL_CARD, render_model_card(meta)), (REPORT, render_report(meta, images, SHEET))):
+    for rel, text in ((MODEL_CARD, render_model_card(meta)), (RESULTS, render_results(meta)), (REPORT, render_report(meta, images, SHEET))):
         _replace(path / rel, text)
     meta["files"] = file_hashes(path)
     meta["integrity"] = integrity(meta)

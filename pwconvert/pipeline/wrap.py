@@ -20,9 +20,11 @@ import numpy as np
 from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
 from pwconvert.errors import ValidationFailed
-from pwconvert.explain.card import render_model_card
+from pwconvert.explain.card import render_model_card, render_results
 from pwconvert.explain.pictures import prototype_sheet
+from pwconvert.explain.replay import record_replay
 from pwconvert.explain.report import render_report
+from pwconvert.explain.viewer import render_viewer
 from pwconvert.explain.views import prototype_image
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
@@ -46,8 +48,8 @@ from pwconvert.pipeline.sources import collect_black_box
 from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
 from pwconvert.pipeline.validate import Report, validate_bundle
 from pwconvert.progress import Progress, status
-from pwconvert.runtime import familiarity_scores
-from pwconvert.runtime.integrity import MODEL_CARD, REPORT, SHEET
+from pwconvert.runtime import Bundle, familiarity_scores
+from pwconvert.runtime.integrity import MODEL_CARD, REPLAY, REPORT, RESULTS, SHEET, VIEWER
 from pwconvert.runtime.sessions import input_dtype, make_session, tune_session_options
 
 CHECK_STATES = 3000
@@ -162,8 +164,13 @@ def wrap(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
         export_check, evaluation, session_options, latencies, familiarity, warnings,
     )
+    meta = bundle_meta(run)
+    with stage("replay"), status("recording the episode for viewer.html and replay.mp4", show_progress):
+        # the bundle as an app opens it, before it exists on disk: the replay's numbers are the runtime's
+        unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(model.SerializeToString(), session_options))
+        recording = record_replay(unwritten, manifest.env, manifest.evaluation.seed)
+        meta["replay"] = {**recording.summary(), "viewer": VIEWER, "movie": REPLAY}
     with stage("bundle"):
-        meta = bundle_meta(run)
         images = {
             entry["image"]: prototype_image(proto, manifest, data, renders, manifest.actions[proto.action].name)
             for entry, proto in zip(meta["prototypes"], prototypes)
@@ -182,7 +189,13 @@ def wrap(
             test_vectors=test_vectors(run),
             images=images,
             arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
-            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET)},
+            documents={
+                MODEL_CARD: render_model_card,
+                RESULTS: render_results,
+                REPORT: lambda final: render_report(final, images, SHEET),
+                VIEWER: lambda final: render_viewer(final, recording, images),
+            },
+            files={REPLAY: recording.movie},
         )
         reports: list[Report] = []
 

@@ -15,6 +15,9 @@ WEIGHTS = "weights.safetensors"
 TEST_VECTORS = "test_vectors.npz"
 MODEL_CARD = "README.md"
 REPORT = "report.html"
+VIEWER = "viewer.html"
+REPLAY = "replay.mp4"
+RESULTS = "results.json"
 SHEET = "sheet.png"
 
 
