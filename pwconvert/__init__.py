@@ -18,10 +18,18 @@ from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
-try:
-    __version__ = version("pwconvert")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
+
+def _installed_version() -> str:
+    """The version of whichever distribution holds this package: the whole tool, or `pwconvert-runtime`."""
+    for distribution in ("pwconvert", "pwconvert-runtime"):
+        try:
+            return version(distribution)
+        except PackageNotFoundError:
+            continue
+    return "0.0.0+unknown"  # running from a source tree that was never installed
+
+
+__version__ = _installed_version()
 
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST_FORMAT_VERSION = 1
@@ -44,4 +52,14 @@ __all__ = ["BUNDLE_FORMAT_VERSION", "MANIFEST_FORMAT_VERSION", "__version__", *_
 def __getattr__(name: str) -> Any:
     if name not in _PUBLIC:
         raise AttributeError(f"module 'pwconvert' has no attribute '{name}'")
-    return getattr(import_module(_PUBLIC[name]), name)
+    try:
+        module = import_module(_PUBLIC[name])
+    except ModuleNotFoundError as exc:
+        if not (exc.name or "").startswith("pwconvert."):
+            raise
+        raise ModuleNotFoundError(
+            f"pwconvert.{name} is part of the converter, which this environment lacks (it has pwconvert-runtime: Bundle and "
+            "Explanation only). Install the whole tool with `pip install pwconvert` to wrap, validate or evaluate bundles.",
+            name=exc.name,
+        ) from exc
+    return getattr(module, name)
