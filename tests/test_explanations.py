@@ -14,6 +14,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from pwconvert.cli.app import app
+from pwconvert.explain.pictures import FRAME_WIDTH
 from pwconvert.manifest import EnvSpec
 from pwconvert.pipeline.collect import run_episodes
 from pwconvert.runtime import Bundle
@@ -74,7 +75,7 @@ def test_episode_replay_has_one_frame_per_step(lunarlander_wrap, tmp_path: Path)
     movie = Image.open(gif)
     assert movie.n_frames == steps and movie.info["duration"] == 20  # LunarLander renders at 50 fps
     movie.seek(steps // 2)
-    assert movie.size[0] == 480
+    assert movie.size[0] == FRAME_WIDTH
 
 
 def test_unfamiliar_states_are_flagged_in_the_runtime(example_wrap) -> None:

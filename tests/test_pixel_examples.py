@@ -17,6 +17,7 @@ import pytest
 import yaml
 from conftest import ROOT
 from PIL import Image
+from test_viewer import check_in_browser, check_replay
 
 from pwconvert.manifest import EnvSpec
 from pwconvert.pipeline.envs import make_env
@@ -79,3 +80,5 @@ def test_pixel_example_wraps_and_runs_on_raw_frames(name: str, steps: int, shape
         picture = Image.open(result.bundle / prototype["image"])
         assert picture.width > 2 * shape[1]  # the rendered scene in colour beside the agent's own view
     assert validate_bundle(result.bundle).passed
+    check_replay(result.bundle)  # the recorded episode: rendered frames, the runtime's numbers, an MP4 of it
+    check_in_browser(result.bundle, name, tmp_path)  # viewer-NAME.png in $PWCONVERT_TEST_ARTIFACTS

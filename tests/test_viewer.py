@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from pwconvert.cli.app import app
 from pwconvert.explain.episode import Episode
+from pwconvert.explain.pictures import FRAME_WIDTH
 from pwconvert.manifest import EnvSpec
 from pwconvert.runtime import Bundle
 
@@ -65,7 +66,7 @@ def check_replay(bundle_dir: Path) -> dict[str, Any]:
     assert all(s.startswith("data:image/png;base64,") for s in data["scenes"])
     assert all(p["image"].startswith("data:image/png;base64,") for p in data["prototypes"])
     frames, size, fps = movie_frames(bundle_dir / "replay.mp4")
-    assert frames == len(steps) and fps == replay["fps"] and size[0] == 480 and size[1] % 2 == 0
+    assert frames == len(steps) and fps == replay["fps"] and size[0] == FRAME_WIDTH and size[1] % 2 == 0
     card = (bundle_dir / "README.md").read_text()
     assert "[viewer.html](viewer.html)" in card and "[replay.mp4](replay.mp4)" in card
     return data
@@ -134,7 +135,7 @@ def test_explain_writes_an_mp4_replay(example_wrap, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "37 steps" in result.output
     frames, (width, height), fps = movie_frames(movie)
-    assert frames == 37 and width == 480 and height % 2 == 0 and fps == 50  # CartPole renders at 50 fps
+    assert frames == 37 and width == FRAME_WIDTH and height % 2 == 0 and fps == 50  # CartPole renders at 50 fps
     assert not list(tmp_path.glob(".*partial"))
 
 
@@ -144,3 +145,28 @@ def test_an_unknown_replay_suffix_is_refused_before_playing(example_wrap, tmp_pa
     text = " ".join(result.output.split())
     assert result.exit_code == 2 and "run.avi" in text and ".mp4" in text and ".gif" in text and "Traceback" not in text
     assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_an_environment_that_cannot_render_replays_its_observations(example_wrap, tmp_path: Path) -> None:
+    """No rgb_array frames: each step's scene is the agent's view of the observation (a chart of the state)."""
+    import gymnasium as gym
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+    from PIL import Image
+
+    from pwconvert.explain.replay import record_replay
+    from pwconvert.explain.viewer import render_viewer
+
+    class Unrendered(CartPoleEnv):
+        metadata = {"render_modes": [], "render_fps": 50}
+
+    if "UnrenderedCartPole-v0" not in gym.registry:
+        gym.register("UnrenderedCartPole-v0", entry_point=Unrendered, max_episode_steps=500)
+    bundle = Bundle.load(example_wrap.bundle)
+    recording = record_replay(bundle, EnvSpec("UnrenderedCartPole-v0"), seed=3, max_steps=20)
+    assert not recording.rendered and recording.summary()["scenes"] == "observations"
+    assert len(recording.steps) == len(recording.scenes) == 20
+    (tmp_path / "replay.mp4").write_bytes(recording.movie)
+    assert movie_frames(tmp_path / "replay.mp4")[0] == 20
+    images = {p["image"]: Image.open(example_wrap.bundle / p["image"]) for p in bundle.meta["prototypes"]}
+    page = render_viewer(bundle.meta, recording, images)
+    assert "the observation as the agent sees it" in page and page.count("data:image/png;base64,") == 20 + len(bundle.prototypes)

@@ -19,6 +19,10 @@ from pwconvert.errors import BundleError
 FORMATS = {".mp4": "MP4 (H.264)", ".gif": "animated GIF"}
 CRF = 23
 """x264's constant quality (its own default): small files, text on the bars stays legible."""
+ROW_ALIGN = 128
+"""Frames are padded to a width that is a multiple of this. FFmpeg lays each plane's rows out on 64-byte lines and
+leaves the bytes past the width unset; x264 reads them, and the same frames then gave different bytes from run to
+run. At a multiple of 128 pixels the chroma rows (half the width) fill their lines, and the output is repeatable."""
 PRESET = "veryfast"
 """x264's speed preset: a wrap encodes its replay, and x264's default (medium) takes about as long as the episode."""
 
@@ -64,9 +68,9 @@ def _counted(frames: Iterable[Image.Image], encoded: Callable[[], None] | None) 
 def encode_mp4(frames: Iterable[Image.Image], target: BinaryIO, fps: int) -> int:
     """H.264 in yuv420p (what every player decodes) into a seekable binary file; returns the frame count.
 
-    yuv420p wants even sides: frames are padded with white to the first frame's size rounded up to even. Encoded
-    in one go, the same frames give the same bytes (one x264 thread, nothing time-dependent in the container), so
-    bundles stay byte-identical across wraps; see explain/replay.py for why the frames are gathered first.
+    Frames are padded with white on the right to a multiple of ROW_ALIGN and at the bottom to an even height
+    (yuv420p). The same frames give the same bytes (one x264 thread, nothing time-dependent in the container), so
+    bundles stay byte-identical across wraps.
     """
     import av
 
@@ -76,7 +80,7 @@ def encode_mp4(frames: Iterable[Image.Image], target: BinaryIO, fps: int) -> int
         for frame in frames:
             rgb = np.asarray(frame.convert("RGB"))
             if stream is None:
-                height, width = rgb.shape[0] + rgb.shape[0] % 2, rgb.shape[1] + rgb.shape[1] % 2
+                height, width = rgb.shape[0] + rgb.shape[0] % 2, -(-rgb.shape[1] // ROW_ALIGN) * ROW_ALIGN
                 stream = container.add_stream("libx264", rate=fps, options={"crf": str(CRF), "preset": PRESET, "threads": "1"})
                 stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
             canvas = np.full((stream.height, stream.width, 3), 255, np.uint8)

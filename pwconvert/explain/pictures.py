@@ -17,8 +17,9 @@ from PIL import Image, ImageDraw, ImageFont
 from pwconvert.runtime import Explanation, Prototype
 
 CARD_WIDTH = 240
-FRAME_WIDTH = 480
-"""Width of a replay frame (the scene above the similarity bars)."""
+FRAME_WIDTH = 512
+"""Width of a replay frame (the scene above the similarity bars): a multiple of explain.movie.ROW_ALIGN, so MP4s
+need no padding."""
 POSITIVE = "#1f77b4"
 NEGATIVE = "#d62728"
 INK = "#222222"

@@ -58,27 +58,27 @@ class Recording:
 
 
 def record_replay(bundle: Bundle, spec: EnvSpec, seed: int, max_steps: int = REPLAY_STEPS) -> Recording:
-    """Play and record one episode, then encode the movie.
-
-    The movie's frames wait as PNGs until the episode is over: x264 encoding interleaved with the environment and
-    onnxruntime gave different bytes from run to run (encoded alone, the same frames give the same bytes), and two
-    wraps of the same inputs must write the same bundle.
-    """
+    """Play and record one episode, then draw and encode the movie from the recorded scenes (each kept once, as the
+    viewer's PNG), so that no list of full frames is held."""
     episode = Episode(bundle, spec, seed, max_steps)
     recording = Recording(seed=seed, fps=episode.fps, rendered=episode.rendered)
     top = max_similarity_of(bundle.meta["model"]["similarity_eps"])
-    pictures = []
+    scenes, whys = [], []
     for step in episode:
-        raw = Image.fromarray(step.scene)
-        scene = _scaled(raw, FRAME_WIDTH)
+        raw = Image.fromarray(step.scene).convert("RGB")
+        # the page enlarges small frames itself (image-rendering: pixelated): they keep their own size
+        scenes.append(_png(_scaled(raw, FRAME_WIDTH) if raw.width > FRAME_WIDTH else raw))
+        whys.append(step.why)
         recording.steps.append(step_record(step))
-        # the page enlarges small frames itself (image-rendering: pixelated): it keeps them at their own size
-        recording.scenes.append(_png_uri(scene if raw.width >= FRAME_WIDTH else raw.convert("RGB")))
         recording.ended = step.last
         recording.episode_return += step.reward
-        pictures.append(_png(episode_frame(np.asarray(scene), step.why, step.index, top)))
+    recording.scenes = ["data:image/png;base64," + base64.b64encode(scene).decode() for scene in scenes]
+    frames = (
+        episode_frame(np.asarray(_scaled(Image.open(io.BytesIO(scene)), FRAME_WIDTH)), why, index, top)
+        for index, (scene, why) in enumerate(zip(scenes, whys))
+    )
     movie = io.BytesIO()
-    encode_mp4((Image.open(io.BytesIO(picture)) for picture in pictures), movie, recording.fps)
+    encode_mp4(frames, movie, recording.fps)
     recording.movie = movie.getvalue()
     return recording
 
@@ -114,6 +114,3 @@ def _png(picture: Image.Image) -> bytes:
     picture.save(buffer, format="PNG", compress_level=1)
     return buffer.getvalue()
 
-
-def _png_uri(scene: Image.Image) -> str:
-    return "data:image/png;base64," + base64.b64encode(_png(scene)).decode()
