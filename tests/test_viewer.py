@@ -60,6 +60,10 @@ def check_replay(bundle_dir: Path) -> dict[str, Any]:
         np.testing.assert_allclose(recorded["v"], why.action_values, atol=1e-4)
         np.testing.assert_allclose(recorded["a"], why.action, atol=1e-4)
         assert recorded["d"] == [p.index for p in why.deciding] and recorded["u"] == why.unfamiliar
+        if step.obs.ndim == 1:  # a feature vector is shown as numbers too
+            np.testing.assert_allclose(recorded["o"], step.obs, atol=1e-4)
+        else:
+            assert "o" not in recorded
     assert replay["return"] == pytest.approx(sum(s.reward for s in played))
     page = (bundle_dir / "viewer.html").read_text()
     assert not re.search(r"""(src|href)=["']?(https?:|//)|<link\b|url\(|@import|fetch\(|XMLHttpRequest""", page)  # nothing from a network
@@ -92,6 +96,8 @@ def check_in_browser(bundle_dir: Path, name: str, tmp_path: Path) -> None:
     flag = re.search(r'<span id="flag" class="flag ([a-z]+)">', shown).group(1)
     assert flag == {True: "unfamiliar", False: "familiar", None: "none"}[data["steps"][step]["u"]]
     assert f"step {step} / {n - 1}" in shown
+    if "o" in data["steps"][step]:
+        assert f"<td>{html.escape(data['labels'][0] if data['labels'] else 'obs[0]')}</td><td>{data['steps'][step]['o'][0]:.3f}</td>" in shown
     beyond = browser.dom((bundle_dir / "viewer.html").as_uri() + f"#step={n + 50}", tmp_path / "profile-end")
     assert f'data-step="{n - 1}"' in beyond  # past the end: the last step, not a blank page
     picture = browser.screenshot(page, f"viewer-{name}.png", tmp_path / "profile-shot", size=(1200, 1000))
@@ -163,7 +169,7 @@ def test_an_environment_that_cannot_render_replays_its_observations(example_wrap
         gym.register("UnrenderedCartPole-v0", entry_point=Unrendered, max_episode_steps=500)
     bundle = Bundle.load(example_wrap.bundle)
     recording = record_replay(bundle, EnvSpec("UnrenderedCartPole-v0"), seed=3, max_steps=20)
-    assert not recording.rendered and recording.summary()["scenes"] == "observations"
+    assert not recording.rendered and recording.summary()["scenes"] == "observations" and recording.summary()["max_steps"] == 20
     assert len(recording.steps) == len(recording.scenes) == 20
     (tmp_path / "replay.mp4").write_bytes(recording.movie)
     assert movie_frames(tmp_path / "replay.mp4")[0] == 20

@@ -20,6 +20,8 @@ from pwconvert.runtime import Bundle, Explanation
 @dataclass(frozen=True)
 class Step:
     index: int
+    obs: np.ndarray
+    """The observation the bundle acted on."""
     scene: np.ndarray  # (H, W, 3) uint8
     why: Explanation
     reward: float
@@ -53,9 +55,10 @@ class Episode:
                     scene = env.render()
                 else:
                     scene = observation_view(agent_input(self.spec, obs), f"step {index}", labels).convert("RGB")
+                seen = np.asarray(obs)
                 obs, reward, terminated, truncated, _ = env.step(why.action)
                 last = bool(terminated or truncated)
-                yield Step(index, np.asarray(scene, dtype=np.uint8), why, float(reward), last)
+                yield Step(index, seen, np.asarray(scene, dtype=np.uint8), why, float(reward), last)
                 if last:
                     return
                 index += 1

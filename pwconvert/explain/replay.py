@@ -1,9 +1,9 @@
 """The episode a bundle carries: recorded by `wrap` with the exported graph, shown by viewer.html and replay.mp4.
 
 One greedy episode from the evaluation seed (the first of the evaluation episodes, without exploration), read off
-the graph through `pwconvert.runtime` as an app would. Per step the viewer gets the scene (a PNG, at most the movie's width), the
-action, a', the similarities, the deciding prototypes and the familiarity; replay.mp4 gets the same frames that
-`pwconvert explain --episode` draws.
+the graph through `pwconvert.runtime` as an app would. Per step the viewer gets the scene (a PNG, at most the
+movie's width), the action, a', the similarities, the deciding prototypes, the familiarity and a short feature
+vector's values; replay.mp4 gets the same frames that `pwconvert explain --episode` draws.
 """
 
 from __future__ import annotations
@@ -27,11 +27,15 @@ REPLAY_STEPS = 300
 --episode` replays any episode in full."""
 DIGITS = 4
 """Decimals kept of each number the viewer shows (it prints two or three)."""
+STATE_VALUES = 32
+"""A feature-vector observation up to this size is shown as numbers beside the scene (longer ones, and images, are
+only pictured)."""
 
 
 @dataclass
 class Recording:
     seed: int
+    max_steps: int
     fps: int
     rendered: bool
     """Scenes are the environment's rendered frames (else the agent's view of the observation)."""
@@ -39,7 +43,7 @@ class Recording:
     scenes: list[str] = field(default_factory=list)
     """One PNG data URI per step."""
     ended: bool = False
-    """The environment ended the episode (else it was cut at REPLAY_STEPS)."""
+    """The environment ended the episode (else it was cut at max_steps)."""
     episode_return: float = 0.0
     movie: bytes = b""
     """replay.mp4: the `explain --episode` frames."""
@@ -51,7 +55,7 @@ class Recording:
             "steps": len(self.steps),
             "return": self.episode_return,
             "ended": self.ended,
-            "max_steps": REPLAY_STEPS,
+            "max_steps": self.max_steps,
             "scenes": "rendered frames" if self.rendered else "observations",
             "fps": self.fps,
         }
@@ -61,7 +65,7 @@ def record_replay(bundle: Bundle, spec: EnvSpec, seed: int, max_steps: int = REP
     """Play and record one episode, then draw and encode the movie from the recorded scenes (each kept once, as the
     viewer's PNG), so that no list of full frames is held."""
     episode = Episode(bundle, spec, seed, max_steps)
-    recording = Recording(seed=seed, fps=episode.fps, rendered=episode.rendered)
+    recording = Recording(seed=seed, max_steps=max_steps, fps=episode.fps, rendered=episode.rendered)
     top = max_similarity_of(bundle.meta["model"]["similarity_eps"])
     scenes, whys = [], []
     for step in episode:
@@ -84,7 +88,8 @@ def record_replay(bundle: Bundle, spec: EnvSpec, seed: int, max_steps: int = REP
 
 
 def step_record(step: Step) -> dict[str, Any]:
-    """One step as the viewer's JSON: action, a', similarities, deciding prototypes, familiarity, reward."""
+    """One step as the viewer's JSON: action, a', similarities, deciding prototypes, familiarity, reward, and a short
+    feature-vector observation itself."""
     why = step.why
     action = why.action if isinstance(why.action, int) else [round(float(a), DIGITS) for a in why.action]
     return {
@@ -95,6 +100,7 @@ def step_record(step: Step) -> dict[str, Any]:
         "f": round(float(why.familiarity), DIGITS),
         "u": why.unfamiliar,
         "r": round(step.reward, DIGITS),
+        **({"o": [round(float(x), DIGITS) for x in step.obs]} if step.obs.ndim == 1 and step.obs.size <= STATE_VALUES else {}),
     }
 
 

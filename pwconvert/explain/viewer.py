@@ -2,7 +2,7 @@
 
 A scrubber (or `#step=N` in the address, or `pwnetViewer.show(N)` from a script) picks a step; the page shows its
 scene, the action and a', one similarity bar per prototype (coloured by the sign of W' * sim, the deciding ones
-outlined), the deciding prototypes' pictures and the familiarity flag. The numbers are the runtime's, recorded by
+outlined), the deciding prototypes' pictures, the familiarity flag and, for a short feature vector, its values. The numbers are the runtime's, recorded by
 `wrap` (explain/replay.py); the page only draws them. Like report.html it records on its root element how many
 images decoded and which step it shows, so a headless browser can check it.
 """
@@ -30,7 +30,7 @@ button { font: inherit; padding: .15rem .7rem; }
 .flag { display: inline-block; padding: .1rem .6rem; border-radius: 1rem; font-weight: 600; }
 .flag.familiar { background: #e3f1e3; color: #1b6e1b; } .flag.unfamiliar { background: #fbe1e1; color: #b01d1d; } .flag.none { background: #eee; }
 #action { font-size: 1.25rem; font-weight: 600; } table { border-collapse: collapse; } td, th { padding: .15rem .6rem; text-align: left; }
-tr.chosen td { font-weight: 600; background: #eef4fb; }
+tr.chosen td { font-weight: 600; background: #eef4fb; } #state { margin-top: .5rem; font-variant-numeric: tabular-nums; }
 .bar { display: grid; grid-template-columns: 40% 1fr 7.5rem; gap: .5rem; align-items: center; padding: 2px 0; color: #666; }
 .bar .label { overflow: hidden; text-overflow: ellipsis; white-space: nowrap; }
 .track { height: 14px; background: #f0f0f0; position: relative; } .fill { position: absolute; left: 0; top: 0; bottom: 0; }
@@ -47,6 +47,7 @@ _BODY = """
  aria-label="step"><span id="step"></span></div>
 <canvas id="timeline" width="400" height="14" title="steps; red: flagged unfamiliar"></canvas>
 <p class="muted">Return so far: <b id="return"></b>. Drag the slider, use the arrow keys, or open this page with #step=N.</p>
+<table id="state"></table>
 </section>
 <section>
 <div>action: <span id="action"></span> <span id="flag" class="flag"></span></div>
@@ -115,6 +116,20 @@ _SCRIPT = """
       if (!data.discrete) tr.appendChild(cell("td", s.a[k].toFixed(3)));
       table.appendChild(tr);
     });
+    var state = $("state");
+    state.textContent = "";
+    if (s.o) {
+      var top = document.createElement("tr");
+      top.appendChild(cell("th", "observation"));
+      top.appendChild(cell("th", "value"));
+      state.appendChild(top);
+      s.o.forEach(function (x, k) {
+        var tr = document.createElement("tr");
+        tr.appendChild(cell("td", data.labels[k] || "obs[" + k + "]"));
+        tr.appendChild(cell("td", x.toFixed(3)));
+        state.appendChild(tr);
+      });
+    }
     var flag = $("flag");
     if (s.u === null) { flag.className = "flag none"; flag.textContent = "familiarity " + s.f.toFixed(2) + " (no calibration)"; }
     else if (s.u) { flag.className = "flag unfamiliar"; flag.textContent = "UNFAMILIAR: familiarity " + s.f.toFixed(2) + " < " + data.threshold.toFixed(2); }
@@ -174,6 +189,7 @@ def viewer_data(meta: dict[str, Any], recording: Recording, images: dict[str, Im
         "discrete": meta["action_space"]["type"] == "discrete",
         "start": meta["action_space"].get("start", 0),
         "actions": [a["name"] for a in meta["actions"]],
+        "labels": meta["env"].get("observation_labels") or [],
         "prototypes": [
             {"name": p["name"], "action": p["action"], "weight": p["weight"], "image": data_uri(thumbnail(images[p["image"]], CARD_WIDTH))}
             for p in meta["prototypes"]
