@@ -226,6 +226,7 @@ FIGURES: list[Figure] = [
       Code("pwconvert/manifest/__init__.py", r"^    patience: int = (\d+)$")),
     F("lr: {}, lr_decay: {},", Code("pwconvert/manifest/__init__.py", r"^    lr: float = ([0-9.]+)$"),
       Code("pwconvert/manifest/__init__.py", r"^    lr_decay: float = ([0-9.]+)$")),
+    F("from the evaluation seed, for at most\n{} steps (`REPLAY_STEPS`", Const("pwconvert/explain/replay.py", "REPLAY_STEPS")),
     F("the black box values the bundle's action within {:.0%} of its best action's value", Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE")),
     F("accuracy may fall {} below it, judged by the fresh accuracy's 99.9% upper confidence bound", Const("pwconvert/pipeline/validate.py", "ACCURACY_DROP")),
     F("calibrated on the held-out episodes at its {:.1%} quantile so that at most {:.0%} of new in-distribution states are flagged",

@@ -21,9 +21,11 @@ import onnxruntime
 from pwconvert import BUNDLE_FORMAT_VERSION
 from pwconvert.agents import BlackBox, load_black_box
 from pwconvert.errors import ManifestError, ValidationFailed
-from pwconvert.explain.card import render_model_card
+from pwconvert.explain.card import render_model_card, render_results
 from pwconvert.explain.pictures import CARD_WIDTH, prototype_sheet
+from pwconvert.explain.replay import record_replay
 from pwconvert.explain.report import render_report
+from pwconvert.explain.viewer import render_viewer
 from pwconvert.explain.views import agent_input, chart_scale, prototype_picture, prototype_scene
 from pwconvert.manifest import Manifest, load_manifest
 from pwconvert.pipeline.actions import ActionMap
@@ -49,8 +51,9 @@ from pwconvert.pipeline.train import Splits, split_rows, train_pwnet
 from pwconvert.pipeline.validate import Report, validate_bundle
 from pwconvert.pipeline.vectors import vectors_json
 from pwconvert.progress import Progress, status
+from pwconvert.runtime import Bundle
 from pwconvert.runtime.contract import runtime_requirements
-from pwconvert.runtime.integrity import MODEL_CARD, REPORT, SHEET, TEST_VECTORS_JSON
+from pwconvert.runtime.integrity import MODEL_CARD, REPLAY, REPORT, RESULTS, SHEET, TEST_VECTORS_JSON, VIEWER
 from pwconvert.runtime.sessions import input_dtype, make_session, tune_session_options
 
 CHECK_STATES = 3000
@@ -188,8 +191,13 @@ def wrap(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
         export_check, evaluation, session_options, latencies, familiarity, requires, warnings, clarity,
     )
+    meta = bundle_meta(run)
+    with stage("replay"), status("recording the episode for viewer.html and replay.mp4", show_progress):
+        # the bundle as an app opens it, before it exists on disk: the replay's numbers are the runtime's
+        unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(model.SerializeToString(), session_options))
+        recording = record_replay(unwritten, manifest.env, manifest.evaluation.seed)
+        meta["replay"] = {**recording.summary(), "viewer": VIEWER, "movie": REPLAY}
     with stage("bundle"):
-        meta = bundle_meta(run)
         scale = chart_scale([agent_input(manifest.env, p.state) for p in prototypes])  # one scale for every chart
         scenes = [prototype_scene(proto, manifest, data, renders) for proto in prototypes]
         names = [manifest.actions[proto.action].name for proto in prototypes]
@@ -213,8 +221,14 @@ def wrap(
             test_vectors=vectors,
             images=images,
             arrays={entry["state"]: proto.state for entry, proto in zip(meta["prototypes"], prototypes)},
-            documents={MODEL_CARD: render_model_card, REPORT: lambda final: render_report(final, images, SHEET),
-                       TEST_VECTORS_JSON: lambda final: vectors_json(vectors, final)},
+            documents={
+                MODEL_CARD: render_model_card,
+                RESULTS: render_results,
+                REPORT: lambda final: render_report(final, images, SHEET),
+                VIEWER: lambda final: render_viewer(final, recording, images),
+                TEST_VECTORS_JSON: lambda final: vectors_json(vectors, final),
+            },
+            files={REPLAY: recording.movie},
         )
         reports: list[Report] = []
 

@@ -17,6 +17,9 @@ TEST_VECTORS = "test_vectors.npz"
 TEST_VECTORS_JSON = "test_vectors.json"
 MODEL_CARD = "README.md"
 REPORT = "report.html"
+VIEWER = "viewer.html"
+REPLAY = "replay.mp4"
+RESULTS = "results.json"
 SHEET = "sheet.png"
 
 
