@@ -18,8 +18,8 @@ from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
+from browser import FLAGS, chromium
 from conftest import ROOT, quick_manifest
-from test_explanations import CHROMIUM_FLAGS, _chromium
 
 from pwconvert.pipeline.vectors import decode, encode
 from pwconvert.runtime.canonical import number_text
@@ -180,9 +180,7 @@ try {
 
 
 def test_a_page_runs_the_bundle_through_js_and_onnxruntime_web(node: str, example_wrap, tmp_path: Path) -> None:
-    chromium = _chromium()
-    if chromium is None:
-        pytest.skip("no chromium on this machine (CI installs Debian's; .ci/run sets PWCONVERT_REQUIRE_BROWSER)")
+    browser_path = chromium()  # a skip, or a failure where .ci/run requires the browser
     site = tmp_path / "site"
     site.mkdir()
     (site / "index.html").write_text(PAGE)
@@ -191,7 +189,7 @@ def test_a_page_runs_the_bundle_through_js_and_onnxruntime_web(node: str, exampl
     server = ThreadingHTTPServer(("127.0.0.1", 0), partial(_Handler, directory=str(site)))
     server.done, server.result = threading.Event(), None
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", f"http://127.0.0.1:{server.server_port}/index.html"],
+    browser = subprocess.Popen([browser_path, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", f"http://127.0.0.1:{server.server_port}/index.html"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         assert server.done.wait(120), "the page never reported a result"

@@ -290,11 +290,11 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
-    F("agrees with it on {:.2%} of the states it visits, yet scores {:.1f} against the agent's {:.1f}: training accuracy is {:.2%}, so the wrapper "
-      "cannot fit this agent's decision boundary, and CartPole does not forgive the remaining errors. With three more prototypes per action the same "
-      "wrap reaches {:.2%} and {:.1f} (in {:.0f} s against {:.0f} s).",
-      J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/pwnet/mean"),
-      J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/black_box/mean"), J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/train"),
+    F("agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
+      "With three more prototypes per action (seeded random states) the same wrap reaches {:.2%} and {:.1f}, in {:.0f} s against {:.0f} s.",
+      J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
+      Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/pwnet/mean"),
+      J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/black_box/mean"),
       J(UNSEEN_DQN, f"{DQN_FOUR}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_FOUR}/evaluation/pwnet/mean"),
       J(UNSEEN_DQN, f"{DQN_FOUR}/seconds"), J(UNSEEN_DQN, f"{DQN_INIT}/seconds")),
     # The paper's baselines (reproduce.py)
@@ -308,11 +308,16 @@ FIGURES: list[Figure] = [
       *(Percent(J(TABLES.format("cartpole"), f"rows/method={m}/fidelity/{k}")) for m in ("pwnet", "pwnet-star") for k in ("mean", "se"))),
     # Performance (benchmarks/run.py, bench_fidelity.py, bench_pixels.py)
     F("`python benchmarks/run.py` (about {:.1f} minutes here)", Minutes(J(RESULTS, "benchmark_seconds"))),
-    F("pwconvert's default fit takes {:.0f}x (CartPole, LunarLander PPO) to {:.0f}x less time at equal or better held-out accuracy ({:.2%} against "
-      "{:.2%} on LunarLander)",
-      speedup(CARTPOLE_PPO), Max(*(speedup(c) for c in (CARTPOLE_PPO, LUNAR_PPO, LUNAR_DQN, DUELING))),
-      J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out")),
-    F("pwconvert's default fit takes {:.0f}x (CartPole, LunarLander PPO)", speedup(LUNAR_PPO)),  # the same figure holds for both
+    F("pwconvert's default fit takes {:.0f}x (CartPole PPO), {:.0f}x (LunarLander PPO), {:.0f}x (LunarLander DQN) and {:.0f}x (the dueling net) "
+      "less time, at equal or better held-out accuracy on the PPO agents ({:.2%} against {:.2%} on LunarLander) but lower on the DQN ({:.2%} "
+      "against {:.2%}; after DAgger {:.2%}). The machine was not idle (load average {:.2f} before the thread timings), and the ratios are "
+      "noisy: the two CartPole rows take the same {} optimizer steps on as many states, yet took {:.1f} s and {:.1f} s.",
+      speedup(CARTPOLE_PPO), speedup(LUNAR_PPO), speedup(LUNAR_DQN), speedup(DUELING),
+      J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_DQN}/authors_loop/held_out"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out"), J(FIDELITY, "threads/load_average_before"),
+      J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_first_fit/steps"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_first_fit/seconds"),
+      J(FIDELITY, f"{DUELING}/pwconvert_first_fit/seconds")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
@@ -365,7 +370,7 @@ ALLOWED: dict[str, str] = {
     "| 200 of 200, 98.69% |": "paper quote (comparison table)",
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
-    "short of the 30x we aimed for": "target",
+    "The aim is 30x or more.": "target",
     # settings, not measurements
     "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
 }
