@@ -15,6 +15,7 @@ import zipfile
 from email.parser import Parser
 from pathlib import Path
 
+import pytest
 from conftest import ROOT
 
 CHECK = ROOT / ".ci" / "check_runtime_wheel.py"
@@ -37,12 +38,13 @@ def _only(names: tuple[str, ...], folder: Path) -> Path:
     return folder
 
 
+@pytest.mark.slow  # .ci/run installs the same wheel from the index in a clean venv and runs a bundle with it
 def test_the_runtime_wheel_runs_a_bundle_without_the_converter(example_wrap, tmp_path: Path) -> None:
     wheel = _build_wheel(tmp_path / "dist")
     names = set(zipfile.ZipFile(wheel).namelist())
     modules = {n for n in names if not n.split("/")[0].endswith(".dist-info")}
-    assert modules == {"pwconvert/__init__.py", "pwconvert/errors.py", "pwconvert/spaces.py",
-                       "pwconvert/runtime/__init__.py", "pwconvert/runtime/integrity.py", "pwconvert/runtime/sessions.py"}
+    runtime = {f"pwconvert/runtime/{p.name}" for p in (ROOT / "pwconvert" / "runtime").glob("*.py")}  # the whole runtime package
+    assert modules == {"pwconvert/__init__.py", "pwconvert/errors.py", "pwconvert/spaces.py", *runtime}
     metadata_name = next(n for n in names if n.endswith(".dist-info/METADATA"))
     metadata = Parser().parsestr(zipfile.ZipFile(wheel).read(metadata_name).decode())
     assert metadata["Name"] == "pwconvert-runtime"

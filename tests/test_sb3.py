@@ -88,9 +88,12 @@ def _manifest_for(zoo, tmp_path: Path) -> Path:
             for i in range(space.size)
         ]
     wrappers = [{"name": n, "kwargs": k} for n, k in WRAPPERS.get(zoo.path.stem, ())]
+    # validate --agent bounds the fresh MSE by the recorded on-policy MSE: two evaluation episodes (quick_manifest's)
+    # make that recorded figure too noisy to bound anything, so continuous agents record it on ten
+    evaluation = {"episodes": 2 if space.discrete else 10}
     return quick_manifest(
         tmp_path / "m.yaml", name=zoo.path.stem, env={"id": zoo.env_id, "wrappers": wrappers}, agent={"format": "sb3", "head": None},
-        data={"episodes": 6, "seed": 0}, actions=actions,
+        data={"episodes": 6, "seed": 0}, actions=actions, evaluation=evaluation,
     )
 
 

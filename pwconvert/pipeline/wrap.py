@@ -192,11 +192,13 @@ def wrap(
         export_check, evaluation, session_options, latencies, familiarity, requires, warnings, clarity,
     )
     meta = bundle_meta(run)
-    with stage("replay"), status("recording the episode for viewer.html and replay.mp4", show_progress):
-        # the bundle as an app opens it, before it exists on disk: the replay's numbers are the runtime's
-        unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(model.SerializeToString(), session_options))
-        recording = record_replay(unwritten, manifest.env, manifest.evaluation.seed)
-        meta["replay"] = {**recording.summary(), "viewer": VIEWER, "movie": REPLAY}
+    recording = None  # offline (no environment to drive): no episode, so no viewer.html or replay.mp4
+    if not offline:
+        with stage("replay"), status("recording the episode for viewer.html and replay.mp4", show_progress):
+            # the bundle as an app opens it, before it exists on disk: the replay's numbers are the runtime's
+            unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(model.SerializeToString(), session_options))
+            recording = record_replay(unwritten, manifest.env, manifest.evaluation.seed)
+            meta["replay"] = {**recording.summary(), "viewer": VIEWER, "movie": REPLAY}
     with stage("bundle"):
         scale = chart_scale([agent_input(manifest.env, p.state) for p in prototypes])  # one scale for every chart
         scenes = [prototype_scene(proto, manifest, data, renders) for proto in prototypes]
@@ -225,10 +227,10 @@ def wrap(
                 MODEL_CARD: render_model_card,
                 RESULTS: render_results,
                 REPORT: lambda final: render_report(final, images, SHEET),
-                VIEWER: lambda final: render_viewer(final, recording, images),
+                **({VIEWER: lambda final: render_viewer(final, recording, images)} if recording else {}),
                 TEST_VECTORS_JSON: lambda final: vectors_json(vectors, final),
             },
-            files={REPLAY: recording.movie},
+            files={REPLAY: recording.movie} if recording else {},
         )
         reports: list[Report] = []
 
