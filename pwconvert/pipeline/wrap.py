@@ -178,14 +178,15 @@ def wrap(
         model = export_policy(black_box, policy, graph_metadata(manifest, prototypes, action_space, observation.shape), uint8_input=observation.dtype == "uint8")
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
-        session_options, latencies = tune_session_options(model.SerializeToString(), observation.shape)
+        graph = model.SerializeToString()  # the bytes every session of this wrap is made from
+        session_options, latencies = tune_session_options(graph, observation.shape)
         familiarity = _calibrate_familiarity(probe, data, splits, manifest.evaluation.familiarity_target)
         requires = runtime_requirements(model.ir_version, max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), onnxruntime.__version__)
 
     evaluation = None
     if manifest.evaluation.episodes > 0:
         with stage("evaluate"):
-            evaluation = _evaluate(model, black_box, manifest, actions, familiarity["threshold"], show_progress)
+            evaluation = _evaluate(graph, black_box, manifest, actions, familiarity["threshold"], show_progress)
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
@@ -196,7 +197,7 @@ def wrap(
     if not offline:
         with stage("replay"), status("recording the episode for viewer.html and replay.mp4", show_progress):
             # the bundle as an app opens it, before it exists on disk: the replay's numbers are the runtime's
-            unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(model.SerializeToString(), session_options))
+            unwritten = Bundle(Path(f"{manifest.name}.pwnet"), meta, make_session(graph, session_options))
             recording = record_replay(unwritten, manifest.env, manifest.evaluation.seed)
             meta["replay"] = {**recording.summary(), "viewer": VIEWER, "movie": REPLAY}
     with stage("bundle"):
@@ -271,9 +272,9 @@ def _calibrate_familiarity(probe: LatentProbe, data: Trajectories, splits: Split
     }
 
 
-def _evaluate(model: Any, black_box: BlackBox, manifest: Manifest, actions: ActionMap, threshold: float, show_progress: bool) -> dict[str, Any]:
+def _evaluate(graph: bytes, black_box: BlackBox, manifest: Manifest, actions: ActionMap, threshold: float, show_progress: bool) -> dict[str, Any]:
     """Reward of the exported graph and of the black box on the same fresh seeds; fidelity and familiarity where the graph goes."""
-    session = make_session(model.SerializeToString())
+    session = make_session(graph)
     feed = input_dtype(session)
     spec = manifest.evaluation
 
