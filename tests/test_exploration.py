@@ -16,7 +16,7 @@ from pwconvert.manifest import EnvSpec, load_manifest
 from pwconvert.pipeline.collect import run_episodes
 from pwconvert.pipeline.diagnostics import block_split, data_warnings, repeated_episodes
 from pwconvert.pipeline.envs import make_env
-from pwconvert.pipeline.replay import replay_frame
+from pwconvert.pipeline.frames import replay_frame
 from pwconvert.pipeline.train import split_rows
 from pwconvert.schema_validation import schema_problems
 from pwconvert.spaces import ObservationSpace

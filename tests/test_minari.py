@@ -86,7 +86,7 @@ def test_source_relabels_every_state_with_the_black_box(in_root: Path, tmp_path:
 
 
 def test_wrap_from_a_dataset_agrees_with_the_agent_live(in_root: Path, tmp_path: Path) -> None:
-    from pwconvert.pipeline.replay import replay_frame
+    from pwconvert.pipeline.frames import replay_frame
     from pwconvert.pipeline.wrap import wrap
     from pwconvert.runtime import Bundle
 

@@ -74,7 +74,7 @@ def test_prototype_pictures_show_the_frames_before_and_after_from_one_replay(tmp
     from pwconvert.explain.views import MOTION, prototype_image
     from pwconvert.manifest import EnvSpec, load_manifest
     from pwconvert.pipeline.collect import run_episodes
-    from pwconvert.pipeline.replay import replay_frame, replay_frames
+    from pwconvert.pipeline.frames import replay_frame, replay_frames
     from pwconvert.pipeline.select import select_prototypes
     from pwconvert.spaces import ActionSpace, ObservationSpace
 

@@ -7,7 +7,7 @@ from pwconvert.errors import EnvironmentSpecError
 from pwconvert.manifest import EnvSpec
 from pwconvert.pipeline.collect import random_policy, run_episodes
 from pwconvert.pipeline.envs import make_env, spaces_of
-from pwconvert.pipeline.replay import replay_frame
+from pwconvert.pipeline.frames import replay_frame
 
 CARTPOLE = EnvSpec("CartPole-v1")
 

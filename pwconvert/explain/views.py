@@ -13,7 +13,7 @@ from pwconvert.errors import ManifestError
 from pwconvert.explain.pictures import wrap_text
 from pwconvert.manifest import EnvSpec, Manifest
 from pwconvert.pipeline.collect import Trajectories
-from pwconvert.pipeline.replay import replay_frames
+from pwconvert.pipeline.frames import replay_frames
 from pwconvert.pipeline.select import PrototypeChoice
 from pwconvert.spaces import ObservationSpace
 
