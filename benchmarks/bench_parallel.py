@@ -3,11 +3,13 @@ pixel observations):
 
     python benchmarks/bench_parallel.py rollouts carracing 4   # the black box drives 4 episodes, per setting: minutes
     python benchmarks/bench_parallel.py wrap carracing         # two full CarRacing wraps: tens of minutes on 2 busy cores
+    python benchmarks/bench_parallel.py env carracing          # the raw environment alone, one process: seconds
 
 `rollouts`: examples/NAME's black box drives EPISODES seeded episodes (collection and evaluation are such runs), the
 two settings alternating REPEATS times; states per second, and whether the two collected the same data. `wrap`: the
 example's wrap in a fresh process on a copy of its manifest that differs only in data.processes; wall and stage times,
-and whether the two bundles are the same. Both record the machine's load. Writes benchmarks/parallel.json (that entry
+and whether the two bundles are the same. `env`: the raw environment stepped with a fixed action (no policy), the
+floor under every rollout. All record the machine's load. Writes benchmarks/parallel.json (that entry
 replaced) and benchmarks/PARALLEL.md, whose projection for a 10M-state collection is arithmetic on the measured
 rates, labelled as projected.
 """
@@ -105,14 +107,41 @@ def rollouts(name: str, episodes: int) -> dict:
     return {"episodes": episodes, "repeats": REPEATS, "same_data": len(set(digests.values())) == 1, "runs": runs}
 
 
+ENV_SECONDS = 10.0
+
+
+def raw_env(name: str) -> dict:
+    """Steps per second of examples/NAME's environment alone in this process, with the action space's middle action."""
+    from pwconvert.manifest import load_manifest
+    from pwconvert.pipeline.envs import make_env
+
+    manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
+    env = make_env(manifest.env)
+    space = env.action_space
+    action = ((space.low + space.high) / 2).astype(space.dtype) if hasattr(space, "low") else int(space.start)
+    load_before = os.getloadavg()[0]
+    env.reset(seed=manifest.data.seed)
+    steps, started = 0, time.perf_counter()
+    while time.perf_counter() - started < ENV_SECONDS:
+        _, _, terminated, truncated, _ = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            env.reset()
+    seconds = time.perf_counter() - started
+    env.close()
+    return {"steps": steps, "seconds": seconds, "steps_per_second": steps / seconds, "load_average": [load_before, os.getloadavg()[0]]}
+
+
 def main() -> None:
-    if len(sys.argv) < 3 or sys.argv[1] not in ("rollouts", "wrap"):
+    if len(sys.argv) < 3 or sys.argv[1] not in ("rollouts", "wrap", "env"):
         raise SystemExit(__doc__)
     mode, name = sys.argv[1], sys.argv[2]
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     entry = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "cores_usable": len(os.sched_getaffinity(0))}
     if mode == "rollouts":
         entry.update(rollouts(name, int(sys.argv[3]) if len(sys.argv) > 3 else 4))
+    elif mode == "env":
+        entry.update(raw_env(name))
     else:
         runs = {}
         with tempfile.TemporaryDirectory() as out:
@@ -155,6 +184,10 @@ def report_md(results: dict) -> str:
                       "policy runs in the wrap's own process, so scaling stops once it, not the environment, is the bottleneck.", "",
                       "| cores | projected collection time |", "|---|---|"]
             lines += [f"| {cores} | {PROJECTED_STATES / (one * cores) / 3600:.1f} h |" for cores in PROJECTED_CORES]
+        elif mode == "env":
+            lines += [f"## {name}: the raw environment alone, one process ({where})", "",
+                      f"{entry['steps_per_second']:.1f} steps/s ({entry['steps']} steps in {entry['seconds']:.1f} s, a fixed action, no policy; "
+                      f"load before/after {_loads([entry['load_average']])}): no rollout of this environment can be faster per core."]
         else:
             lines += [f"## {name}: the whole wrap ({where})", "",
                       "| setting | wrap wall | collect | dagger | evaluate | load before/after | same bundle content |", "|---|---|---|---|---|---|---|"]
