@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -59,6 +60,20 @@ def graphs(name: str, agent: str) -> tuple[bytes, bytes, np.ndarray, bool]:
     return bundle.SerializeToString(), alone.SerializeToString(), obs, pixels
 
 
+def optimized_nodes(graph: bytes) -> int:
+    """Nodes onnxruntime runs after its own graph optimizations (at batch 1 each costs a dispatch of its own)."""
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as folder:
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.optimized_model_filepath = str(Path(folder) / "optimized.onnx")
+        options.log_severity_level = 3
+        ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+        return len(onnx.load(options.optimized_model_filepath).graph.node)
+
+
 def measure(name: str, agent: str) -> dict:
     from pwconvert.runtime.sessions import make_session
 
@@ -71,6 +86,7 @@ def measure(name: str, agent: str) -> dict:
     return {
         "kind": kind, "outputs": outputs, "black_box_us": timing.a_us, "bundle_us": timing.b_us, "ratio": timing.ratio,
         "ratio_quartiles": list(timing.ratio_iqr), "bound": BOUNDS[kind], "met": timing.ratio <= BOUNDS[kind],
+        "nodes_after_optimization": {"black_box": optimized_nodes(alone), "bundle": optimized_nodes(bundle)},
     }
 
 
@@ -79,19 +95,20 @@ def report(r: dict) -> str:
     lines = [
         "# The bundle graph against its black box at batch 1 (explanation outputs included)",
         "",
-        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores, load average {r['load_average_1min']:.1f} at the start: other work "
-        f"shared the machine), onnxruntime {m['onnxruntime']}, one thread; rerun with "
+        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores, load average {r['load_average_1min']:.1f} at the start"
+        f"{': other work shared the machine' if r['load_average_1min'] >= 1 else ''}), onnxruntime {m['onnxruntime']}, one thread; rerun with "
         "`python benchmarks/bench_outputs.py`. Heads freshly initialised (latency does not depend on the trained values); "
-        "the ratio is the median of adjacent blocks' ratios (quartiles beside it).",
+        "the ratio is the median of adjacent blocks' ratios (quartiles beside it). Nodes: what onnxruntime runs after its "
+        "own graph optimizations.",
         "",
-        "| example | kind | black box ONNX (us) | bundle ONNX (us) | bundle / black box (quartiles) | bound |",
-        "|---|---|---|---|---|---|",
+        "| example | kind | black box ONNX (us) | bundle ONNX (us) | bundle / black box (quartiles) | bound | nodes: black box / bundle |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in CASES:
         e = r[name]
         q = e["ratio_quartiles"]
         lines.append(f"| {name} | {e['kind']} | {e['black_box_us']:.1f} | {e['bundle_us']:.1f} | {e['ratio']:.3f}x ({q[0]:.2f}-{q[1]:.2f}) | "
-                     f"<= {e['bound']} {'met' if e['met'] else 'missed'} |")
+                     f"<= {e['bound']} {'met' if e['met'] else 'missed'} | {e['nodes_after_optimization']['black_box']} / {e['nodes_after_optimization']['bundle']} |")
     return "\n".join(lines) + "\n"
 
 
