@@ -82,10 +82,13 @@ def measure(name: str, agent: str) -> dict:
     outputs = [o.name for o in ours.get_outputs()]
     feed = {"obs": obs}
     timing = paired(lambda: theirs.run(None, feed), lambda: ours.run(None, feed), rounds=150, block_seconds=0.02)
+    action = paired(lambda: theirs.run(None, feed), lambda: ours.run(["action"], feed), rounds=150, block_seconds=0.02)
     kind = "pixels" if pixels else "mlp"
     return {
         "kind": kind, "outputs": outputs, "black_box_us": timing.a_us, "bundle_us": timing.b_us, "ratio": timing.ratio,
         "ratio_quartiles": list(timing.ratio_iqr), "bound": BOUNDS[kind], "met": timing.ratio <= BOUNDS[kind],
+        "action_only": {"black_box_us": action.a_us, "bundle_us": action.b_us, "ratio": action.ratio, "ratio_quartiles": list(action.ratio_iqr),
+                        "met": action.ratio <= BOUNDS[kind]},
         "nodes_after_optimization": {"black_box": optimized_nodes(alone), "bundle": optimized_nodes(bundle)},
     }
 
@@ -98,17 +101,22 @@ def report(r: dict) -> str:
         f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores, load average {r['load_average_1min']:.1f} at the start"
         f"{': other work shared the machine' if r['load_average_1min'] >= 1 else ''}), onnxruntime {m['onnxruntime']}, one thread; rerun with "
         "`python benchmarks/bench_outputs.py`. Heads freshly initialised (latency does not depend on the trained values); "
-        "the ratio is the median of adjacent blocks' ratios (quartiles beside it). Nodes: what onnxruntime runs after its "
-        "own graph optimizations.",
+        "the ratio is the median of adjacent blocks' ratios (quartiles beside it). 'All outputs' fetches the five outputs, "
+        "as `explain` does; 'action only' fetches the action, as `act` does (pwconvert.runtime, js/). Nodes: what "
+        "onnxruntime runs after its own graph optimizations.",
         "",
-        "| example | kind | black box ONNX (us) | bundle ONNX (us) | bundle / black box (quartiles) | bound | nodes: black box / bundle |",
-        "|---|---|---|---|---|---|---|",
+        "| example | kind | black box ONNX (us) | bundle, all outputs (us) | ratio (quartiles) | bundle, action only (us) | ratio (quartiles) | bound | nodes: black box / bundle |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in CASES:
         e = r[name]
         q = e["ratio_quartiles"]
+        a = e["action_only"]
+        qa = a["ratio_quartiles"]
+        verdict = " / ".join(f"{label} {'met' if ok else 'missed'}" for label, ok in (("all", e["met"]), ("action", a["met"])))
         lines.append(f"| {name} | {e['kind']} | {e['black_box_us']:.1f} | {e['bundle_us']:.1f} | {e['ratio']:.3f}x ({q[0]:.2f}-{q[1]:.2f}) | "
-                     f"<= {e['bound']} {'met' if e['met'] else 'missed'} | {e['nodes_after_optimization']['black_box']} / {e['nodes_after_optimization']['bundle']} |")
+                     f"{a['bundle_us']:.1f} | {a['ratio']:.3f}x ({qa[0]:.2f}-{qa[1]:.2f}) | <= {e['bound']}: {verdict} | "
+                     f"{e['nodes_after_optimization']['black_box']} / {e['nodes_after_optimization']['bundle']} |")
     return "\n".join(lines) + "\n"
 
 
