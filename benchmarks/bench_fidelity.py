@@ -1,13 +1,15 @@
 """Fidelity where it matters: pwconvert's default training and DAgger against the paper authors' training loop.
 
-    python benchmarks/bench_fidelity.py     # about 10 minutes on 2 cores; writes fidelity.json and FIDELITY.md
+    python benchmarks/bench_fidelity.py     # about 15 minutes on 2 cores; writes fidelity.json and FIDELITY.md
 
 Per agent, on the same cached latents, split and prototypes: pwconvert's default fit (the stopping rule, one
 thread), its DAgger rounds, and a re-implementation of the authors' loop (one head module per prototype,
 prototypes re-encoded every batch, batch 32, 100 epochs, an evaluation pass after every epoch keeping the best).
 Each wrapper then drives 30 fresh episodes (the evaluation seeds wrap uses) with the black box labelling every
 state it visits: on-policy agreement, the near-tie agreement for value-based agents, and reward beside the black
-box's on the same seeds. Then training time with 1 and 2 torch threads, idle and beside a busy process.
+box's on the same seeds. For value-based agents both trainers' first fits are repeated at more training seeds
+(held-out accuracy varies by seed there). Then training time with 1 and 2 torch threads, idle and beside a busy
+process.
 """
 
 from __future__ import annotations
@@ -34,6 +36,9 @@ from reference_trainer import accuracy, train_reference  # noqa: E402
 EPISODES = 30
 REFERENCE_EPOCHS = 100
 THREAD_REPEATS = 3
+VALUE_SEEDS = 3
+"""Training seeds for value-based agents' held-out comparison: near-tied action values make one fit's held-out
+accuracy vary by several points from seed to seed, for both trainers."""
 
 
 def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]:
@@ -87,6 +92,7 @@ def _case(data) -> dict:
     ref_model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, config.seed,
                                    size=config.prototype_size, eval_rows=splits.val)
     ref_seconds = time.perf_counter() - started
+    seeds = _seeds(data, first, ref_model, ref_seconds) if data.black_box.q_values else None
     black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
     return {
         "states": int(len(data.latents)), "train": int(len(splits.train)), "test": int(len(splits.test)),
@@ -105,7 +111,32 @@ def _case(data) -> dict:
             "held_out": accuracy(ref_model, data.latents[splits.test], data.targets[splits.test]),
             "on_policy": _drive(_reference_policy(ref_model, data), data, seed),
         },
+        **({"seeds": seeds} if seeds else {}),
     }
+
+
+def _seeds(data, first, ref_model, ref_seconds) -> dict:
+    """Held-out accuracy and training time of both trainers at VALUE_SEEDS training seeds (the first as above)."""
+    from dataclasses import replace
+
+    config, splits = data.manifest.training, data.splits
+    test = (data.latents[splits.test], data.targets[splits.test])
+    rows = {"seeds": [config.seed + k for k in range(VALUE_SEEDS)],
+            "pwconvert_first_fit": [{"held_out": first.fidelity["test"], "seconds": first.seconds}],
+            "authors_loop": [{"held_out": accuracy(ref_model, *test), "seconds": ref_seconds}]}
+    for seed in rows["seeds"][1:]:
+        fit = _train(data, replace(config, seed=seed))
+        rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
+        torch.set_num_threads(1)
+        started = time.perf_counter()
+        model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, seed,
+                                   size=config.prototype_size, eval_rows=splits.val)
+        rows["authors_loop"].append({"held_out": accuracy(model, *test), "seconds": time.perf_counter() - started})
+    for trainer in ("pwconvert_first_fit", "authors_loop"):
+        scores = [r["held_out"] for r in rows[trainer]]
+        rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "min": min(scores), "max": max(scores),
+                                   "seconds": statistics.mean(r["seconds"] for r in rows[trainer])}
+    return rows
 
 
 def _train(data, config):
@@ -180,6 +211,14 @@ def report(r: dict) -> str:
     lines += ["", "Training-time ratio of the authors' loop to pwconvert's default fit (same latents, one thread each):", ""]
     for name, c in r["cases"].items():
         lines.append(f"- {name}: {c['authors_loop']['seconds'] / c['pwconvert_first_fit']['seconds']:.0f}x")
+    seeded = {name: c["seeds"] for name, c in r["cases"].items() if "seeds" in c}
+    if seeded:
+        lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean, min-max; the rows above are the first seed):", "",
+                  "| agent | seeds | authors' loop | pwconvert default fit | mean time: authors / ours |", "|---|---|---|---|---|"]
+        for name, sd in seeded.items():
+            a, b = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"]
+            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {_pct(a['held_out'])} ({_pct(a['min'])}-{_pct(a['max'])}) | "
+                         f"{_pct(b['held_out'])} ({_pct(b['min'])}-{_pct(b['max'])}) | {a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
     lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
     for name, c in r["cases"].items():
         path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])

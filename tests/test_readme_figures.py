@@ -279,16 +279,16 @@ FIGURES: list[Figure] = [
     # Value-based agents (bench_fidelity.py, bench_unseen_dqn.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
       "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({:.1%} -> {:.1%} -> {:.1%} -> {:.1%} "
-      "measured while driving) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f}. The PPO agents are decisive and need little "
-      "of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
+      "measured while driving, then {:.1%}: that round's wrapper is not kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f}, short of",
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/reward/mean"),
-      *(J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/rounds/{i}/value") for i in range(4)),
+      *(J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/rounds/{i}/value") for i in range(5)),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean")),
+    F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
     F("agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
       "With three more prototypes per action (seeded random states) the same wrap reaches {:.2%} and {:.1f}, in {:.0f} s against {:.0f} s.",
@@ -309,15 +309,12 @@ FIGURES: list[Figure] = [
     # Performance (benchmarks/run.py, bench_fidelity.py, bench_pixels.py)
     F("`python benchmarks/run.py` (about {:.1f} minutes here)", Minutes(J(RESULTS, "benchmark_seconds"))),
     F("pwconvert's default fit takes {:.0f}x (CartPole PPO), {:.0f}x (LunarLander PPO), {:.0f}x (LunarLander DQN) and {:.0f}x (the dueling net) "
-      "less time, at equal or better held-out accuracy on the PPO agents ({:.2%} against {:.2%} on LunarLander) but lower on the DQN ({:.2%} "
-      "against {:.2%}; after DAgger {:.2%}). The machine was not idle (load average {:.2f} before the thread timings), and the ratios are "
-      "noisy: the two CartPole rows take the same {} optimizer steps on as many states, yet took {:.1f} s and {:.1f} s.",
+      "less time. Its held-out accuracy is {:.2%} against the authors' {:.2%} on LunarLander PPO; on the DQN, whose near-tied values make a fit's "
+      "accuracy vary by seed, it is {:.2%} against {:.2%} (the mean over {} training seeds; {:.2%} after DAgger).",
       speedup(CARTPOLE_PPO), speedup(LUNAR_PPO), speedup(LUNAR_DQN), speedup(DUELING),
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out"),
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_DQN}/authors_loop/held_out"),
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out"), J(FIDELITY, "threads/load_average_before"),
-      J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_first_fit/steps"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_first_fit/seconds"),
-      J(FIDELITY, f"{DUELING}/pwconvert_first_fit/seconds")),
+      J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/held_out"),
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
@@ -370,7 +367,8 @@ ALLOWED: dict[str, str] = {
     "| 200 of 200, 98.69% |": "paper quote (comparison table)",
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
-    "The aim is 30x or more.": "target",
+    "The aim is 30x or more at no lower fidelity.": "target",
+    "short of the project's aim of a reward within 5% of the black box's": "target",
     # settings, not measurements
     "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
 }
