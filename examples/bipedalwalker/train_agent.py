@@ -1,6 +1,7 @@
 """Train the BipedalWalker-v3 example agent with stable-baselines3 SAC and save it as `agent.zip` beside this file.
 
-    python examples/bipedalwalker/train_agent.py                 # 500k steps; resumes from checkpoints/ if present
+    python examples/bipedalwalker/train_agent.py                 # 500k steps; resumes from checkpoints/ if present,
+                                                                 # else from agent.zip (an empty replay buffer)
     python examples/bipedalwalker/train_agent.py --steps 800000  # train on from the last checkpoint
 
 Hyperparameters are the RL Baselines3 Zoo's for BipedalWalker-v3 (SAC with state-dependent exploration). The run
@@ -115,6 +116,12 @@ def main() -> None:
         model = SAC.load(ckpt / "model.zip", env=gym.make(ENV_ID))
         model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         print(f"resumed at step {model.num_timesteps}", flush=True)
+    elif args.out.exists() and history:
+        # checkpoints/ is not committed: a fresh checkout keeps only the best agent. Its weights and optimizer go on
+        # learning; the replay buffer starts empty, so the first `learning_starts` steps only collect.
+        model = SAC.load(args.out, env=gym.make(ENV_ID))
+        model.learning_starts = model.num_timesteps + model.learning_starts
+        print(f"resumed from {args.out.name} at step {model.num_timesteps}, replay buffer empty", flush=True)
     else:
         model = make_model(args.seed)
     remaining = args.steps - model.num_timesteps
