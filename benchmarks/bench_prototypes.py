@@ -1,6 +1,6 @@
 """Are the default prototypes clear to a person? `select: confident` against the paper's `class_mean`.
 
-    python benchmarks/bench_prototypes.py [EXAMPLE ...]   # default cartpole lunarlander lunarlander_dqn; ~10 min on 2 cores
+    python benchmarks/bench_prototypes.py [--seeds N] [EXAMPLE ...]   # default: cartpole lunarlander lunarlander_dqn, 1 seed; ~10 min on 2 cores
 
 Per example, on one collection of the example's data (as wrap collects it), every prototype of the manifest is
 chosen once with each selector, and measured: the percentile of the black box's confidence at the prototype among
@@ -8,11 +8,14 @@ all visited states where it chose that action (its probability; the action-value
 the smallest observation distance between prototypes of different actions, over the median distance of random
 pairs of visited states; the smallest step gap between two prototypes of one episode; and the fidelity of the
 wrapper trained as wrap trains it (first fit, then DAgger): on the held-out episodes, and on-policy over the
-evaluation episodes with the black box labelling every visited state. Writes prototypes.json and PROTOTYPES.md.
+evaluation episodes with the black box labelling every visited state; with `--seeds N`, at N training seeds (the
+manifest's and the next ones: the mean, with the range, is reported). The examples measured replace their entries
+in prototypes.json; PROTOTYPES.md is rewritten from it.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from dataclasses import replace
@@ -82,7 +85,16 @@ def _fidelity(manifest, data, splits, black_box, actions, chosen) -> dict:
             "reward": visited.return_stats()}
 
 
-def _example(name: str, agent: str) -> dict:
+def _seeded(manifest, data, splits, black_box, actions, chosen, seeds: int) -> dict:
+    """_fidelity at `seeds` training seeds: the means, the range and every seed's figures."""
+    runs = [_fidelity(replace(manifest, training=replace(manifest.training, seed=manifest.training.seed + k)), data, splits, black_box, actions, chosen)
+            for k in range(seeds)]
+    mean = {key: float(np.mean([r[key] for r in runs])) for key in ("held_out", "on_policy", "on_policy_near_tie") if key in runs[0]}
+    span = {f"{key}_range": [min(r[key] for r in runs), max(r[key] for r in runs)] for key in mean}
+    return {**mean, **span, "seeds": [manifest.training.seed + k for k in range(seeds)], "per_seed": runs}
+
+
+def _example(name: str, agent: str, seeds: int) -> dict:
     from pwconvert.agents import load_black_box
     from pwconvert.manifest import load_manifest
     from pwconvert.pipeline import scores
@@ -104,44 +116,57 @@ def _example(name: str, agent: str) -> dict:
         print(f"  {selector} ...", flush=True)
         chosen = select_prototypes(_with_selector(manifest, selector), data, splits.train, space, observation, black_box.q_values)
         result["selectors"][selector] = {**_clarity(data, chosen, space, black_box.q_values, scale),
-                                         **_fidelity(manifest, data, splits, black_box, actions, chosen)}
+                                         **_seeded(manifest, data, splits, black_box, actions, chosen, seeds)}
     return result
 
 
 def report(r: dict) -> str:
-    m = r["machine"]
+    machines = sorted({f"{e['machine']['cpu']} ({e['machine']['cores']} cores), torch {e['machine']['torch']}" for e in r["examples"].values()})
     lines = [
         "# Prototype clarity: `select: confident` against `class_mean`",
         "",
-        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with "
+        f"Measured on {'; '.join(machines)}, each example on the date beside it. Rerun with "
         "`python benchmarks/bench_prototypes.py`. Per example one collection of the manifest's episodes; every "
         "prototype chosen with each selector. Confidence percentile: share of the visited states where the black box "
         "chose the prototype's action whose confidence (probability; action-value margin for value-based agents) is at "
         "or below the prototype's (the worst prototype's is shown). Distance: smallest observation distance between "
         "prototypes of different actions over the median distance of random pairs of visited states. Step gap: "
         "smallest gap between two prototypes of one episode (- : no two share an episode). Fidelity: trained as wrap "
-        "trains (first fit and DAgger), held out and on the wrapper's own evaluation episodes.",
+        "trains (first fit and DAgger), held out and on the wrapper's own evaluation episodes: the mean over the "
+        "training seeds listed, with the range when there are several.",
         "",
-        "| example | selector | prototypes (episode:step, confidence percentile) | min confidence percentile | min distance / median pair | min step gap | held-out fidelity | on-policy fidelity |",
-        "|---|---|---|---|---|---|---|---|",
+        "| example (measured) | selector | prototypes (episode:step, confidence percentile) | min confidence percentile | min distance / median pair | min step gap | training seeds | held-out fidelity | on-policy fidelity |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, e in r["examples"].items():
         for selector, s in e["selectors"].items():
             protos = ", ".join(f"{p['episode']}:{p['step']} ({100 * p['confidence_percentile']:.0f}%)" for p in s["prototypes"])
             gap = "-" if s["min_step_gap_same_episode"] is None else str(s["min_step_gap_same_episode"])
-            lines.append(f"| {name} ({e['confidence']}) | {selector} | {protos} | {100 * s['min_confidence_percentile']:.1f}% | "
-                         f"{s['min_distance_over_median_pair']:.2f} | {gap} | {100 * s['held_out']:.2f}% | {100 * s['on_policy']:.2f}% |")
+            lines.append(f"| {name} ({e['confidence']}; {e['measured'][:10]}) | {selector} | {protos} | {100 * s['min_confidence_percentile']:.1f}% | "
+                         f"{s['min_distance_over_median_pair']:.2f} | {gap} | {', '.join(map(str, s['seeds']))} | {_figure(s, 'held_out')} | {_figure(s, 'on_policy')} |")
     lines.append("")
     return "\n".join(lines)
 
 
+def _figure(s: dict, key: str) -> str:
+    if len(s["seeds"]) == 1:
+        return f"{100 * s[key]:.2f}%"
+    low, high = s[key + "_range"]
+    return f"{100 * s[key]:.2f}% ({100 * low:.2f}-{100 * high:.2f})"
+
+
 def main() -> None:
-    names = sys.argv[1:] or list(DEFAULT)
-    results = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "examples": {}}
-    for name in names:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds per selection")
+    parser.add_argument("examples", nargs="*", default=list(DEFAULT))
+    args = parser.parse_args()
+    path = HERE / "prototypes.json"
+    results = {"examples": json.loads(path.read_text())["examples"] if path.is_file() else {}}
+    for name in args.examples:
         print(f"{name} ...", flush=True)
-        results["examples"][name] = _example(name, DEFAULT.get(name) or next(p.name for p in (EXAMPLES / name).glob("agent.*")))
-    (HERE / "prototypes.json").write_text(json.dumps(results, indent=2) + "\n")
+        entry = _example(name, DEFAULT.get(name) or next(p.name for p in (EXAMPLES / name).glob("agent.*")), args.seeds)
+        results["examples"][name] = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), **entry}
+    path.write_text(json.dumps(results, indent=2) + "\n")
     (HERE / "PROTOTYPES.md").write_text(report(results))
     print((HERE / "PROTOTYPES.md").read_text())
 
