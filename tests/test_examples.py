@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from conftest import LUNARLANDER
 
 from pwconvert.pipeline.validate import validate_bundle
@@ -33,6 +34,9 @@ def test_cartpole_example_meets_the_paper(example_wrap) -> None:
     assert max(export.max_abs_diff.values()) < 1e-4  # a fixed bound, not the tolerance that widens near prototypes
 
 
+# A minute or more: out of the default run. `python benchmarks/bench_examples.py pendulum` wraps the example in full,
+# and test_sb3's SAC and TD3 cases and test_cli's continuous run keep continuous wraps in the default run.
+@pytest.mark.slow
 def test_pendulum_continuous_example(tmp_path) -> None:
     """SAC with tanh squashing and unscaling: the wrapper learns the action before unscaling, in [-1, 1]."""
     from conftest import ROOT
