@@ -331,7 +331,7 @@ FIGURES: list[Figure] = [
       J(RESULTS, "inference/fixed_cost_us"),
       Min(extra_nodes("CartPole-v1"), extra_nodes("LunarLander-v3")), Max(extra_nodes("CartPole-v1"), extra_nodes("LunarLander-v3")),
       Min(node_cost("CartPole-v1"), node_cost("LunarLander-v3")), Max(node_cost("CartPole-v1"), node_cost("LunarLander-v3"))),
-    F("the last run measured the bundle at {:.2f}x the black box on onnxruntime's pool ({:.0f} against {:.0f} us) but {:.2f}x in the column timed "
+    F("the last run measured the bundle at {:.2f}x the black box on onnxruntime's pool ({:.0f} against {:.0f} us) and {:.2f}x in the column timed "
       "under wrap's choice",
       Ratio(J(RESULTS, f"{CNN}/batch_1/bundle_onnx_ort_default_threads_us"), J(RESULTS, f"{CNN}/batch_1/black_box_onnx_ort_default_threads_us")),
       J(RESULTS, f"{CNN}/batch_1/bundle_onnx_ort_default_threads_us"), J(RESULTS, f"{CNN}/batch_1/black_box_onnx_ort_default_threads_us"),
