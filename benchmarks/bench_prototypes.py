@@ -1,6 +1,6 @@
 """Are the default prototypes clear to a person? `select: confident` against the paper's `class_mean`.
 
-    python benchmarks/bench_prototypes.py [--seeds N] [EXAMPLE ...]   # default: cartpole lunarlander lunarlander_dqn, 1 seed; ~10 min on 2 cores
+    python benchmarks/bench_prototypes.py [--seeds N] [EXAMPLE ...]   # default: cartpole lunarlander lunarlander_dqn, 1 seed; ~10 min per seed on 2 cores
 
 Per example, on one collection of the example's data (as wrap collects it), every prototype of the manifest is
 chosen once with each selector, and measured: the percentile of the black box's confidence at the prototype among
@@ -126,7 +126,7 @@ def report(r: dict) -> str:
         "# Prototype clarity: `select: confident` against `class_mean`",
         "",
         f"Measured on {'; '.join(machines)}, each example on the date beside it. Rerun with "
-        "`python benchmarks/bench_prototypes.py`. Per example one collection of the manifest's episodes; every "
+        "`python benchmarks/bench_prototypes.py --seeds N`, N the number of training seeds listed. Per example one collection of the manifest's episodes; every "
         "prototype chosen with each selector. Confidence percentile: share of the visited states where the black box "
         "chose the prototype's action whose confidence (probability; action-value margin for value-based agents) is at "
         "or below the prototype's (the worst prototype's is shown). Distance: smallest observation distance between "
