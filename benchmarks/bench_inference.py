@@ -79,10 +79,9 @@ def fixed_cost_us() -> float:
     return 1e6 * per_call(lambda: session.run(None, x))
 
 
-def node_profile(model: Path, space, runs: int = 3000) -> dict[str, object]:
-    """onnxruntime's own profile of the bundle at batch 1: nodes after graph optimisation, median kernel time each."""
+def node_profile(model: Path | bytes, obs: np.ndarray, runs: int = 3000) -> dict[str, object]:
+    """onnxruntime's own profile of a graph on a batch-1 `obs`: nodes after graph optimisation, median kernel time each."""
     import json as _json
-    import tempfile
 
     import onnxruntime as ort
 
@@ -90,10 +89,10 @@ def node_profile(model: Path, space, runs: int = 3000) -> dict[str, object]:
     options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
     options.enable_profiling = True
     options.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
-    session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(model if isinstance(model, bytes) else str(model), options, providers=["CPUExecutionProvider"])
     from pwconvert.runtime.sessions import input_dtype
 
-    feed = {"obs": random_observations(space, 1).astype(input_dtype(session))}
+    feed = {"obs": obs.astype(input_dtype(session))}
     for _ in range(runs):
         session.run(None, feed)
     events = _json.loads(Path(session.end_profiling()).read_text())
@@ -146,10 +145,8 @@ def measure(agent_path: Path, bundle_path: Path) -> dict:
         row["overhead_vs_black_box_onnx"] = row["bundle_onnx_chosen_us"] / row["black_box_onnx_chosen_us"]
         row["speedup_vs_torch_eager"] = row["black_box_torch_eager_us"] / row["bundle_onnx_chosen_us"]
         entry[f"batch_{batch}"] = row
-    entry["profile_batch_1"] = {"bundle": node_profile(bundle_path / "model.onnx", bundle.observation_space)}
-    profiled_alone = Path(tempfile.mkdtemp()) / "black_box.onnx"
-    profiled_alone.write_bytes(alone)
-    entry["profile_batch_1"]["black_box"] = node_profile(profiled_alone, bundle.observation_space)
+    one = random_observations(bundle.observation_space, 1)
+    entry["profile_batch_1"] = {"bundle": node_profile(bundle_path / "model.onnx", one), "black_box": node_profile(alone, one)}
     return entry
 
 

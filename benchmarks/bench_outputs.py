@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -60,20 +59,6 @@ def graphs(name: str, agent: str) -> tuple[bytes, bytes, np.ndarray, bool]:
     return bundle.SerializeToString(), alone.SerializeToString(), obs, pixels
 
 
-def optimized_nodes(graph: bytes) -> int:
-    """Nodes onnxruntime runs after its own graph optimizations (at batch 1 each costs a dispatch of its own)."""
-    import onnx
-    import onnxruntime as ort
-
-    with tempfile.TemporaryDirectory() as folder:
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.optimized_model_filepath = str(Path(folder) / "optimized.onnx")
-        options.log_severity_level = 3
-        ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
-        return len(onnx.load(options.optimized_model_filepath).graph.node)
-
-
 def measure(name: str, agent: str) -> dict:
     from pwconvert.runtime.sessions import make_session
 
@@ -89,7 +74,7 @@ def measure(name: str, agent: str) -> dict:
         "ratio_quartiles": list(timing.ratio_iqr), "bound": BOUNDS[kind], "met": timing.ratio <= BOUNDS[kind],
         "action_only": {"black_box_us": action.a_us, "bundle_us": action.b_us, "ratio": action.ratio, "ratio_quartiles": list(action.ratio_iqr),
                         "met": action.ratio <= BOUNDS[kind]},
-        "nodes_after_optimization": {"black_box": optimized_nodes(alone), "bundle": optimized_nodes(bundle)},
+        "nodes_after_optimisation": {which: bench_inference.node_profile(graph, obs)["nodes_after_optimisation"] for which, graph in (("black_box", alone), ("bundle", bundle))},
     }
 
 
@@ -116,7 +101,7 @@ def report(r: dict) -> str:
         verdict = " / ".join(f"{label} {'met' if ok else 'missed'}" for label, ok in (("all", e["met"]), ("action", a["met"])))
         lines.append(f"| {name} | {e['kind']} | {e['black_box_us']:.1f} | {e['bundle_us']:.1f} | {e['ratio']:.3f}x ({q[0]:.2f}-{q[1]:.2f}) | "
                      f"{a['bundle_us']:.1f} | {a['ratio']:.3f}x ({qa[0]:.2f}-{qa[1]:.2f}) | <= {e['bound']}: {verdict} | "
-                     f"{e['nodes_after_optimization']['black_box']} / {e['nodes_after_optimization']['bundle']} |")
+                     f"{e['nodes_after_optimisation']['black_box']} / {e['nodes_after_optimisation']['bundle']} |")
     return "\n".join(lines) + "\n"
 
 
