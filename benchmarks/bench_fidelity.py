@@ -87,12 +87,9 @@ def _case(data) -> dict:
     seed = data.manifest.evaluation.seed
     first = _train(data, config)
     rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, splits, data.manifest, data.black_box, data.actions)
-    torch.set_num_threads(1)  # the same thread count for the authors' loop
-    started = time.perf_counter()
-    ref_model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, config.seed,
-                                   size=config.prototype_size, eval_rows=splits.val)
-    ref_seconds = time.perf_counter() - started
-    seeds = _seeds(data, first, ref_model, ref_seconds) if data.black_box.q_values else None
+    ref_model, ref_seconds = _authors_loop(data, config.seed)
+    held_out = _held_out(ref_model, data)
+    seeds = _seeds(data, first, held_out, ref_seconds) if data.black_box.q_values else None
     black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
     return {
         "states": int(len(data.latents)), "train": int(len(splits.train)), "test": int(len(splits.test)),
@@ -108,30 +105,40 @@ def _case(data) -> dict:
         },
         "authors_loop": {
             "seconds": ref_seconds, "epochs": REFERENCE_EPOCHS, "batch_size": 32,
-            "held_out": accuracy(ref_model, data.latents[splits.test], data.targets[splits.test]),
+            "held_out": held_out,
             "on_policy": _drive(_reference_policy(ref_model, data), data, seed),
         },
         **({"seeds": seeds} if seeds else {}),
     }
 
 
-def _seeds(data, first, ref_model, ref_seconds) -> dict:
+def _authors_loop(data, seed: int):
+    """(model, seconds) of the authors' loop on the case's latents, on one thread as pwconvert's fit."""
+    config, splits = data.manifest.training, data.splits
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, seed,
+                               size=config.prototype_size, eval_rows=splits.val)
+    return model, time.perf_counter() - started
+
+
+def _held_out(model, data) -> float:
+    return accuracy(model, data.latents[data.splits.test], data.targets[data.splits.test])
+
+
+def _seeds(data, first, ref_held_out: float, ref_seconds: float) -> dict:
     """Held-out accuracy and training time of both trainers at VALUE_SEEDS training seeds (the first as above)."""
     from dataclasses import replace
 
-    config, splits = data.manifest.training, data.splits
-    test = (data.latents[splits.test], data.targets[splits.test])
+    config = data.manifest.training
     rows = {"seeds": [config.seed + k for k in range(VALUE_SEEDS)],
             "pwconvert_first_fit": [{"held_out": first.fidelity["test"], "seconds": first.seconds}],
-            "authors_loop": [{"held_out": accuracy(ref_model, *test), "seconds": ref_seconds}]}
+            "authors_loop": [{"held_out": ref_held_out, "seconds": ref_seconds}]}
     for seed in rows["seeds"][1:]:
         fit = _train(data, replace(config, seed=seed))
         rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
-        torch.set_num_threads(1)
-        started = time.perf_counter()
-        model, _ = train_reference(data.prototype_latents, data.weights, data.latents, data.targets, splits.train, REFERENCE_EPOCHS, seed,
-                                   size=config.prototype_size, eval_rows=splits.val)
-        rows["authors_loop"].append({"held_out": accuracy(model, *test), "seconds": time.perf_counter() - started})
+        model, seconds = _authors_loop(data, seed)
+        rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
     for trainer in ("pwconvert_first_fit", "authors_loop"):
         scores = [r["held_out"] for r in rows[trainer]]
         rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "min": min(scores), "max": max(scores),
