@@ -87,11 +87,11 @@ def _fidelity(manifest, data, splits, black_box, actions, chosen) -> dict:
 
 def _seeded(manifest, data, splits, black_box, actions, chosen, seeds: int) -> dict:
     """_fidelity at `seeds` training seeds: the means, the range and every seed's figures."""
-    runs = [_fidelity(replace(manifest, training=replace(manifest.training, seed=manifest.training.seed + k)), data, splits, black_box, actions, chosen)
-            for k in range(seeds)]
+    listed = [manifest.training.seed + k for k in range(seeds)]
+    runs = [_fidelity(replace(manifest, training=replace(manifest.training, seed=seed)), data, splits, black_box, actions, chosen) for seed in listed]
     mean = {key: float(np.mean([r[key] for r in runs])) for key in ("held_out", "on_policy", "on_policy_near_tie") if key in runs[0]}
     span = {f"{key}_range": [min(r[key] for r in runs), max(r[key] for r in runs)] for key in mean}
-    return {**mean, **span, "seeds": [manifest.training.seed + k for k in range(seeds)], "per_seed": runs}
+    return {**mean, **span, "seeds": listed, "per_seed": runs}
 
 
 def _example(name: str, agent: str, seeds: int) -> dict:
