@@ -171,8 +171,19 @@ def _threads(data) -> dict:
     return result
 
 
+def _warm_up() -> float:
+    """Seconds of torch's one-time work on the first optimizer a process builds (it imports torch._dynamo then).
+
+    Paid once, before any timed fit: otherwise it lands on whichever trainer runs first, not on training.
+    """
+    started = time.perf_counter()
+    torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+    return time.perf_counter() - started
+
+
 def run() -> dict:
-    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES, "cases": {}}
+    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES, "cases": {},
+                     "warm_up_seconds": _warm_up()}
     with tempfile.TemporaryDirectory() as folder:
         for name, (example, agent, manifest, agent_path) in _cases(Path(folder)).items():
             print(name, "...", flush=True)
@@ -199,7 +210,9 @@ def report(r: dict) -> str:
         "",
         f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with "
         "`python benchmarks/bench_fidelity.py`. Same latents, split and prototypes for every trainer; each wrapper drives "
-        f"{r['episodes']} fresh episodes (wrap's evaluation seeds) and the black box labels every state it visits.",
+        f"{r['episodes']} fresh episodes (wrap's evaluation seeds) and the black box labels every state it visits. "
+        f"Torch's one-time work on a process's first optimizer ({r['warm_up_seconds']:.1f} s: it imports torch._dynamo) is done "
+        "before any timed fit, so neither trainer's time includes it.",
         "",
         "| agent | trainer | training time | held-out accuracy | on-policy accuracy | within 1% of best value | reward (black box) |",
         "|---|---|---|---|---|---|---|",

@@ -367,7 +367,7 @@ ALLOWED: dict[str, str] = {
     "| 200 of 200, 98.69% |": "paper quote (comparison table)",
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
-    "The aim is 30x or more at no lower fidelity.": "target",
+    "The aim is 30x or more at no lower fidelity:": "target",
     "short of the project's aim of a reward within 5% of the black box's": "target",
     # settings, not measurements
     "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
