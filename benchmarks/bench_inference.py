@@ -85,17 +85,18 @@ def node_profile(model: Path | bytes, obs: np.ndarray, runs: int = 3000) -> dict
 
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
-    options.enable_profiling = True
-    options.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
-    session = ort.InferenceSession(model if isinstance(model, bytes) else str(model), options, providers=["CPUExecutionProvider"])
     from pwconvert.runtime.sessions import input_dtype
 
-    feed = {"obs": obs.astype(input_dtype(session))}
-    for _ in range(runs):
-        session.run(None, feed)
-    events = _json.loads(Path(session.end_profiling()).read_text())
+    with tempfile.TemporaryDirectory() as folder:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
+        options.enable_profiling = True
+        options.profile_file_prefix = str(Path(folder) / "ort")
+        session = ort.InferenceSession(model if isinstance(model, bytes) else str(model), options, providers=["CPUExecutionProvider"])
+        feed = {"obs": obs.astype(input_dtype(session))}
+        for _ in range(runs):
+            session.run(None, feed)
+        events = _json.loads(Path(session.end_profiling()).read_text())
     kernels: dict[str, list[float]] = {}
     for event in events:
         if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
