@@ -106,8 +106,8 @@ def test_the_unfamiliar_rate_rises_out_of_distribution(lunarlander_wrap) -> None
     assert 0 < lunarlander_wrap.evaluation["unfamiliar_rate"] <= target
 
 
-# LunarLander's wrap takes most of a minute: out of the default run. `python benchmarks/bench_unseen_dqn.py` wraps an
-# SB3 zip from init's manifest, and bench_prototypes.py measures `confident` prototypes on LunarLander.
+# LunarLander's wrap takes most of a minute: out of the default run. `python benchmarks/bench_unseen.py` wraps
+# SB3 zips from init's manifest, and bench_prototypes.py measures `confident` prototypes on LunarLander.
 @pytest.mark.parametrize("example", ["cartpole", pytest.param("lunarlander", marks=pytest.mark.slow)])
 def test_init_writes_a_manifest_that_wraps_unchanged(example: str, tmp_path: Path) -> None:
     agent, env_id = (EXAMPLE_AGENT, "CartPole-v1") if example == "cartpole" else (LUNARLANDER / "agent.zip", "LunarLander-v3")

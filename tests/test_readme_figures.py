@@ -12,7 +12,7 @@ file (each file's Markdown twin says how), then update README to what this test 
 
     benchmarks/results.json      python benchmarks/run.py                      (RESULTS.md)
     benchmarks/fidelity.json     python benchmarks/bench_fidelity.py           (FIDELITY.md)
-    benchmarks/unseen_dqn.json   python benchmarks/bench_unseen_dqn.py         (UNSEEN_DQN.md)
+    benchmarks/unseen.json       python benchmarks/bench_unseen.py             (UNSEEN.md)
     benchmarks/pixels.json       python benchmarks/bench_pixels.py out/        (PIXELS.md)
     benchmarks/unfamiliar.json   python benchmarks/bench_unfamiliar.py         (UNFAMILIAR.md)
     benchmarks/examples.json     python benchmarks/bench_examples.py NAME ...  (EXAMPLES.md)
@@ -36,7 +36,7 @@ README = ROOT / "README.md"
 
 RESULTS = "benchmarks/results.json"
 FIDELITY = "benchmarks/fidelity.json"
-UNSEEN_DQN = "benchmarks/unseen_dqn.json"
+UNSEEN = "benchmarks/unseen.json"
 PIXELS = "benchmarks/pixels.json"
 UNFAMILIAR = "benchmarks/unfamiliar.json"
 EXAMPLES = "benchmarks/examples.json"
@@ -47,8 +47,12 @@ LUNAR_PPO = "cases/LunarLander-v3, PPO (SB3)"
 LUNAR_DQN = "cases/LunarLander-v3, DQN (SB3)"
 DUELING = "cases/CartPole-v1, dueling Q-net via agent.latent (TorchScript)"
 CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
-DQN_INIT = "wraps/init's manifest (1 prototype per action)"
-DQN_FOUR = "wraps/4 prototypes per action"
+INIT = "wraps/init's manifest (1 prototype per action)"
+DQN_INIT = f"agents/dqn/{INIT}"
+DQN_FOUR = "agents/dqn/wraps/4 prototypes per action"
+A2C_INIT = f"agents/a2c/{INIT}"
+QRDQN_INIT = f"agents/qrdqn/{INIT}"
+DUELING_INIT = f"agents/dueling/{INIT}"
 
 
 def normalize(text: str) -> str:
@@ -276,7 +280,7 @@ FIGURES: list[Figure] = [
       J(EXAMPLES, "breakout/evaluation/episodes"), J(EXAMPLES, "breakout/evaluation/on_policy/value"), Minutes(J(EXAMPLES, "breakout/wall_seconds"))),
     F("Peak memory of the wrap ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)): {:.0f} MB for Breakout ({} games)",
       J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
-    # Value-based agents (bench_fidelity.py, bench_unseen_dqn.py)
+    # Value-based and unseen agents (bench_fidelity.py, bench_unseen.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
       "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({:.1%} -> {:.1%} -> {:.1%} -> {:.1%} "
       "measured while driving, then {:.1%}: that round's wrapper is not kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f}, short of",
@@ -290,13 +294,20 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
-    F("agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
+    F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
       "With three more prototypes per action (seeded random states) the same wrap reaches {:.2%} and {:.1f}, in {:.0f} s against {:.0f} s.",
-      J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
-      Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/pwnet/mean"),
-      J(UNSEEN_DQN, f"{DQN_INIT}/evaluation/black_box/mean"),
-      J(UNSEEN_DQN, f"{DQN_FOUR}/fidelity/on_policy"), J(UNSEEN_DQN, f"{DQN_FOUR}/evaluation/pwnet/mean"),
-      J(UNSEEN_DQN, f"{DQN_FOUR}/seconds"), J(UNSEEN_DQN, f"{DQN_INIT}/seconds")),
+      J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
+      Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(UNSEEN, f"{DQN_INIT}/evaluation/pwnet/mean"),
+      J(UNSEEN, f"{DQN_INIT}/evaluation/black_box/mean"),
+      J(UNSEEN, f"{DQN_FOUR}/fidelity/on_policy"), J(UNSEEN, f"{DQN_FOUR}/evaluation/pwnet/mean"),
+      J(UNSEEN, f"{DQN_FOUR}/seconds"), J(UNSEEN, f"{DQN_INIT}/seconds")),
+    F("An SB3 A2C: {:.2%}, and {:.1f} against {:.1f}. An sb3-contrib QR-DQN: {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
+      J(UNSEEN, f"{A2C_INIT}/fidelity/on_policy"), J(UNSEEN, f"{A2C_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{A2C_INIT}/evaluation/black_box/mean"),
+      J(UNSEEN, f"{QRDQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{QRDQN_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(UNSEEN, f"{QRDQN_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{QRDQN_INIT}/evaluation/black_box/mean")),
+    F("as for any custom Q-network): {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
+      J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(UNSEEN, f"{DUELING_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{DUELING_INIT}/evaluation/black_box/mean")),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),
@@ -414,7 +425,7 @@ def test_every_cited_results_file_is_written_by_a_script() -> None:
         path = ROOT / file
         assert path.is_file(), f"{file} is missing"
         twin = {"benchmarks/results.json": "benchmarks/RESULTS.md", "benchmarks/fidelity.json": "benchmarks/FIDELITY.md",
-                "benchmarks/unseen_dqn.json": "benchmarks/UNSEEN_DQN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
+                "benchmarks/unseen.json": "benchmarks/UNSEEN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
                 "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md"}.get(file)
         if twin is None:  # reproduce/results/*.json: reproduce.py writes them and TABLES.md
             assert file.startswith("benchmarks/reproduce/results/") and (ROOT / "benchmarks/reproduce/reproduce.py").is_file()

@@ -1,0 +1,240 @@
+"""Agents that are not examples, trained here and wrapped as a new user would: SB3 DQN and A2C, sb3-contrib QR-DQN,
+and a dueling TorchScript Q-net.
+
+    python benchmarks/bench_unseen.py [AGENT ...]   # default: every agent; 5-10 minutes each on 2 cores
+
+Each SB3 agent is trained with the RL Baselines3 Zoo's CartPole-v1 settings for its algorithm (the best greedy
+checkpoint kept, looked at every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
+q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
+`agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default. For
+the DQN a second wrap gives each action three more prototypes (seeded random states) beside init's one: the
+wrapper's capacity, not its training, is what one prototype per action limits on that agent. The agents measured
+replace their entries in unseen.json; UNSEEN.md is rewritten from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from common import machine  # noqa: E402
+
+ENV = "CartPole-v1"
+CHECK_EVERY = 5000
+OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "gamma": 0.99,
+              "target_update_interval": 10, "train_freq": 256, "gradient_steps": 128, "exploration_fraction": 0.16,
+              "exploration_final_eps": 0.04}
+AGENTS = {
+    # name: (package, algorithm, constructor options, environments, training steps, extra prototypes per action)
+    "dqn": ("stable_baselines3", "DQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 80_000, 3),
+    "a2c": ("stable_baselines3", "A2C", {"ent_coef": 0.0}, 8, 500_000, 0),
+    "qrdqn": ("sb3_contrib", "QRDQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256], "n_quantiles": 10}}, 1, 80_000, 0),
+}
+DERIVED = {"dueling": "dqn"}
+"""Agents rebuilt from a trained one (same function, another architecture and format)."""
+AGENT_KEYS = {"dueling": {"q_values": True}}
+"""Added to init's `agent:` keys, as README tells the user of a custom Q-network (SB3 zips say it themselves)."""
+
+
+def greedy(model) -> float:
+    """Mean return of `model.predict(deterministic=True)` over 10 seeded episodes."""
+    import gymnasium as gym
+
+    env, returns = gym.make(ENV), []
+    for k in range(10):
+        obs, _ = env.reset(seed=100 + k)
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(int(action))
+            total, done = total + float(reward), terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+def train(name: str, out: Path) -> float:
+    """Train agent `name` and save its best greedy checkpoint to `out`; that checkpoint's greedy return."""
+    import importlib
+
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    torch.set_num_threads(1)
+    package, algorithm, options, envs, steps, _ = AGENTS[name]
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    class KeepBest(BaseCallback):
+        best, due = -np.inf, CHECK_EVERY
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.due:
+                self.due += CHECK_EVERY
+                score = greedy(self.model)
+                if score > self.best:
+                    self.best = score
+                    self.model.save(out)
+            return True
+
+    cls = getattr(importlib.import_module(package), algorithm)
+    model = cls("MlpPolicy", make_vec_env(ENV, n_envs=envs, seed=0), seed=0, verbose=0, **options)
+    keeper = KeepBest()
+    model.learn(steps, callback=keeper)
+    return keeper.best
+
+
+def dueling(zip_path: Path, out: Path) -> float:
+    """The DQN zip's Q-network as a TorchScript dueling net with the same outputs; its greedy return."""
+    import torch
+    from stable_baselines3 import DQN
+    from torch import nn
+
+    q_net = DQN.load(zip_path, device="cpu").q_net.q_net  # Linear, ReLU, Linear, ReLU, Linear
+
+    class Dueling(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            last = q_net[-1]
+            self.features = nn.Sequential(*list(q_net)[:-1])
+            self.advantage = nn.Linear(last.in_features, last.out_features)
+            self.value = nn.Linear(last.in_features, 1)
+            with torch.no_grad():
+                self.advantage.load_state_dict(last.state_dict())
+                self.value.weight.copy_(last.weight.mean(dim=0, keepdim=True))  # V(f) = mean A(f): q = A(f) exactly
+                self.value.bias.copy_(last.bias.mean().reshape(1))
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            f = self.features(obs)
+            a = self.advantage(f)
+            return self.value(f) + a - a.mean(dim=1, keepdim=True)
+
+    torch.jit.script(Dueling().eval()).save(str(out))
+
+    class Greedy:
+        def __init__(self, module) -> None:
+            self.module = module
+
+        def predict(self, obs, deterministic: bool = True):
+            with torch.no_grad():
+                return int(self.module(torch.as_tensor(obs, dtype=torch.float32)[None]).argmax()), None
+
+    return greedy(Greedy(torch.jit.load(str(out))))
+
+
+def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> tuple[Path, float]:
+    """(checkpoint, greedy return) of agent `name`, trained (or rebuilt) once per run."""
+    if name not in trained:
+        if name in DERIVED:
+            source, _ = agent_file(DERIVED[name], folder, trained)
+            path = folder / f"{name}.pt"
+            trained[name] = (path, dueling(source, path))
+        else:
+            path = folder / f"{name}.zip"
+            trained[name] = (path, train(name, path))
+    return trained[name]
+
+
+def describe(name: str) -> tuple[str, int, int]:
+    """(what the agent is, its training steps, extra prototypes per action)."""
+    if name in DERIVED:
+        _, steps, _ = describe(DERIVED[name])
+        return f"{DERIVED[name]}'s Q-function as a dueling TorchScript net", steps, 0
+    package, algorithm, _, _, steps, extra = AGENTS[name]
+    return f"{package}.{algorithm}", steps, extra
+
+
+def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> dict:
+    import yaml
+
+    from pwconvert.manifest.starter import starter_manifest
+    from pwconvert.pipeline.wrap import wrap
+
+    what, steps, extra = describe(name)
+    result: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "algorithm": what,
+                    "training_steps": steps, "wraps": {}}
+    agent, result["agent_greedy_return"] = agent_file(name, folder, trained)
+    work = folder / name
+    work.mkdir()
+    starter = yaml.safe_load(starter_manifest(agent, ENV))
+    if name in AGENT_KEYS:
+        starter["agent"] = {**starter.get("agent", {}), **AGENT_KEYS[name]}
+    manifests = {"init's manifest (1 prototype per action)": starter}
+    if extra:
+        more = yaml.safe_load(starter_manifest(agent, ENV))
+        for action in more["actions"]:
+            action["prototypes"] += [{"name": f"{action['name']}, random state {k}", "weight": 1.0, "state": {"select": "random"}} for k in range(extra)]
+        manifests[f"{1 + extra} prototypes per action"] = more
+    for label, manifest in manifests.items():
+        path = work / "manifest.yaml"
+        path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+        result["wraps"][label] = {"agent_keys": manifest.get("agent", {})}
+        wrapped = wrap(agent, path, work / "out", force=True)
+        meta = json.loads((wrapped.bundle / "bundle.json").read_text())
+        result["wraps"][label] |= {
+            "fidelity": meta["metrics"]["fidelity"], "evaluation": meta["metrics"]["evaluation"], "dagger": meta["metrics"]["dagger"],
+            "seconds": sum(wrapped.timings.values()), "training": {k: meta["training"][k] for k in ("epochs_run", "stopped", "prototype_size")},
+        }
+    return result
+
+
+def report(r: dict) -> str:
+    lines = [
+        f"# Agents that are not examples: trained on {ENV} here, wrapped with every default",
+        "",
+        "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
+        "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest; the DQN also "
+        "with three more prototypes per action. Near-tie: the share of visited states where the black box values the "
+        "wrapper's action within 1% of its best (value-based agents only). The dueling net is the DQN's function: it tests "
+        "the format and `agent.latent`, not another agent's behaviour.",
+        "",
+        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | DAgger rounds | wrap time |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, a in r["agents"].items():
+        for label, w in a["wraps"].items():
+            fid, ev = w["fidelity"], w["evaluation"]
+            rounds = " -> ".join(f"{100 * x['value']:.2f}%" for x in w["dagger"]["rounds"])
+            tie = f"{100 * fid['on_policy_near_tie']:.2f}%" if "on_policy_near_tie" in fid else "-"
+            lines.append(
+                f"| {name}: {a['algorithm']}, {a['training_steps']} steps, greedy {a['agent_greedy_return']:.1f} ({a['measured'][:10]}, {a['machine']['cpu']}) | "
+                f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
+                f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
+                f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "
+                f"{rounds} (kept {w['dagger']['kept_round']}) | {w['seconds']:.0f} s |"
+            )
+    return "\n".join([*lines, ""])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    names = [*AGENTS, *DERIVED]
+    parser.add_argument("agents", nargs="*", help=f"any of {', '.join(names)} (default: every one)")
+    args = parser.parse_args()
+    unknown = set(args.agents) - set(names)
+    if unknown:
+        parser.error(f"unknown agents {sorted(unknown)}; choose from {names}")
+    args.agents = args.agents or names
+    path = HERE / "unseen.json"
+    results = json.loads(path.read_text()) if path.exists() else {"agents": {}}
+    trained: dict[str, tuple[Path, float]] = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for name in args.agents:
+            print(f"{name} ...", flush=True)
+            results["agents"][name] = measure(name, Path(folder), trained)
+    results["agents"] = {name: results["agents"][name] for name in names if name in results["agents"]}
+    path.write_text(json.dumps(results, indent=2) + "\n")
+    (HERE / "UNSEEN.md").write_text(report(results))
+    print(report(results))
+
+
+if __name__ == "__main__":
+    main()
