@@ -32,8 +32,11 @@ BOUNDS = {"mlp": 1.5, "pixels": 1.25}
 """The issue's goals for the bundle / black box ratio at batch 1."""
 
 
-def graphs(name: str, agent: str) -> tuple[bytes, bytes, np.ndarray, bool]:
-    """(bundle graph, black box graph, one observation, pixels?) for an example, built from its manifest."""
+def graphs(name: str, agent: str) -> tuple[bytes, bytes, bytes, np.ndarray, bool]:
+    """(bundle graph, black box graph, their shared encoder alone, one observation, pixels?) for an example, built
+    from its manifest."""
+    import onnx
+
     from pwconvert.agents import load_black_box
     from pwconvert.manifest import load_manifest
     from pwconvert.pipeline.envs import make_env, spaces_of
@@ -55,25 +58,30 @@ def graphs(name: str, agent: str) -> tuple[bytes, bytes, np.ndarray, bool]:
     bundle = export_policy(black_box, ExportedPolicy(model, black_box.action_map(space)).eval(), {}, uint8_input=pixels)
     alone = bench_inference.black_box_graph(black_box, space)
     alone = take_uint8(alone) if pixels else alone
+    encoder = onnx.ModelProto()
+    encoder.CopyFrom(black_box.encoder)
+    encoder = take_uint8(encoder) if pixels else encoder
     obs = bench_inference.random_observations(observation, 1)
-    return bundle.SerializeToString(), alone.SerializeToString(), obs, pixels
+    return bundle.SerializeToString(), alone.SerializeToString(), encoder.SerializeToString(), obs, pixels
 
 
 def measure(name: str, agent: str) -> dict:
     from pwconvert.runtime.sessions import make_session
 
-    bundle, alone, obs, pixels = graphs(name, agent)
-    ours, theirs = make_session(bundle), make_session(alone)
+    bundle, alone, encoder, obs, pixels = graphs(name, agent)
+    ours, theirs, shared = make_session(bundle), make_session(alone), make_session(encoder)
     outputs = [o.name for o in ours.get_outputs()]
     feed = {"obs": obs}
     timing = paired(lambda: theirs.run(None, feed), lambda: ours.run(None, feed), rounds=150, block_seconds=0.02)
     action = paired(lambda: theirs.run(None, feed), lambda: ours.run(["action"], feed), rounds=150, block_seconds=0.02)
+    alone_encoder = paired(lambda: theirs.run(None, feed), lambda: shared.run(None, feed), rounds=150, block_seconds=0.02)
     kind = "pixels" if pixels else "mlp"
     return {
         "kind": kind, "outputs": outputs, "black_box_us": timing.a_us, "bundle_us": timing.b_us, "ratio": timing.ratio,
         "ratio_quartiles": list(timing.ratio_iqr), "bound": BOUNDS[kind], "met": timing.ratio <= BOUNDS[kind],
         "action_only": {"black_box_us": action.a_us, "bundle_us": action.b_us, "ratio": action.ratio, "ratio_quartiles": list(action.ratio_iqr),
                         "met": action.ratio <= BOUNDS[kind]},
+        "encoder_alone": {"black_box_us": alone_encoder.a_us, "encoder_us": alone_encoder.b_us, "ratio": alone_encoder.ratio},
         "nodes_after_optimisation": {which: bench_inference.node_profile(graph, obs)["nodes_after_optimisation"] for which, graph in (("black_box", alone), ("bundle", bundle))},
     }
 
@@ -88,19 +96,25 @@ def report(r: dict) -> str:
         "`python benchmarks/bench_outputs.py`. Heads freshly initialised (latency does not depend on the trained values); "
         "the ratio is the median of adjacent blocks' ratios (quartiles beside it). 'All outputs' fetches the five outputs, "
         "as `explain` does; 'action only' fetches the action, as `act` does (pwconvert.runtime, js/). Nodes: what "
-        "onnxruntime runs after its own graph optimizations.",
+        "onnxruntime runs after its own graph optimizations. Encoder alone: the agent's graph up to z, which the black box "
+        "and the bundle share; the rest of the black box is its own head and argmax (or clipping), the rest of the bundle "
+        "the PW-Net. In black-box units, the PW-Net on the action path costs (action-only ratio - encoder ratio), against "
+        "(1 - encoder ratio) for the agent's own head; the bound leaves it (bound - encoder ratio). Shown for MLPs only: a CNN's head is within timing noise of nothing.",
         "",
-        "| example | kind | black box ONNX (us) | bundle, all outputs (us) | ratio (quartiles) | bundle, action only (us) | ratio (quartiles) | bound | nodes: black box / bundle |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| example | kind | black box ONNX (us) | bundle, all outputs (us) | ratio (quartiles) | bundle, action only (us) | ratio (quartiles) | bound | encoder alone / black box | PW-Net / own head (action path) | nodes: black box / bundle |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in CASES:
         e = r[name]
         q = e["ratio_quartiles"]
         a = e["action_only"]
         qa = a["ratio_quartiles"]
+        enc = e["encoder_alone"]["ratio"]
+        share = f"{(a['ratio'] - enc) / (1 - enc):.1f}x (the bound allows {(e['bound'] - enc) / (1 - enc):.1f}x)" if e["kind"] == "mlp" else "-"
         verdict = " / ".join(f"{label} {'met' if ok else 'missed'}" for label, ok in (("all", e["met"]), ("action", a["met"])))
         lines.append(f"| {name} | {e['kind']} | {e['black_box_us']:.1f} | {e['bundle_us']:.1f} | {e['ratio']:.3f}x ({q[0]:.2f}-{q[1]:.2f}) | "
                      f"{a['bundle_us']:.1f} | {a['ratio']:.3f}x ({qa[0]:.2f}-{qa[1]:.2f}) | <= {e['bound']}: {verdict} | "
+                     f"{enc:.3f}x | {share} | "
                      f"{e['nodes_after_optimisation']['black_box']} / {e['nodes_after_optimisation']['bundle']} |")
     return "\n".join(lines) + "\n"
 
