@@ -6,10 +6,12 @@ and a dueling TorchScript Q-net.
 Each SB3 agent is trained with the RL Baselines3 Zoo's CartPole-v1 settings for its algorithm (the best greedy
 checkpoint kept, looked at every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
 q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
-`agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default. For
-the DQN a second wrap gives each action three more prototypes (seeded random states) beside init's one: the
-wrapper's capacity, not its training, is what one prototype per action limits on that agent. The agents measured
-replace their entries in unseen.json; UNSEEN.md is rewritten from it.
+`agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default, and
+again with the paper's `class_mean` prototypes in place of init's `confident` ones (fidelity before and after, and
+the black box's confidence at each prototype as bundle.json records it, with wrap's warnings). For the DQN a third
+wrap gives each action three more prototypes (seeded random states) beside init's one: the wrapper's capacity, not
+its training, is what one prototype per action limits on that agent. The agents measured replace their entries in
+unseen.json; UNSEEN.md is rewritten from it.
 """
 
 from __future__ import annotations
@@ -143,6 +145,15 @@ def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) 
     return trained[name]
 
 
+def with_selector(manifest: dict, selector: str) -> dict:
+    """A copy of `manifest` with every prototype chosen by `selector`."""
+    out = json.loads(json.dumps(manifest))
+    for action in out["actions"]:
+        for proto in action["prototypes"]:
+            proto["state"] = {"select": selector}
+    return out
+
+
 def describe(name: str) -> tuple[str, int, int]:
     """(what the agent is, its training steps, extra prototypes per action)."""
     if name in DERIVED:
@@ -167,7 +178,7 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     starter = yaml.safe_load(starter_manifest(agent, ENV))
     if name in AGENT_KEYS:
         starter["agent"] = {**starter.get("agent", {}), **AGENT_KEYS[name]}
-    manifests = {"init's manifest (1 prototype per action)": starter}
+    manifests = {"init's manifest (1 prototype per action)": starter, "init's manifest with select: class_mean": with_selector(starter, "class_mean")}
     if extra:
         more = yaml.safe_load(starter_manifest(agent, ENV))
         for action in more["actions"]:
@@ -182,6 +193,7 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
         result["wraps"][label] |= {
             "fidelity": meta["metrics"]["fidelity"], "evaluation": meta["metrics"]["evaluation"], "dagger": meta["metrics"]["dagger"],
             "seconds": sum(wrapped.timings.values()), "training": {k: meta["training"][k] for k in ("epochs_run", "stopped", "prototype_size")},
+            "prototypes": [{k: p[k] for k in ("name", "selection", "episode", "step", "confidence_percentile", "warnings")} for p in meta["prototypes"]],
         }
     return result
 
@@ -191,13 +203,17 @@ def report(r: dict) -> str:
         f"# Agents that are not examples: trained on {ENV} here, wrapped with every default",
         "",
         "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
-        "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest; the DQN also "
-        "with three more prototypes per action. Near-tie: the share of visited states where the black box values the "
+        "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
+        "prototypes), again with the paper's `class_mean` ones, and the DQN also with three more prototypes per action. "
+        "Confidence percentile: the share of visited states where the black box chose the prototype's action whose "
+        "confidence (probability; value margin for value-based agents) is at or below the prototype's. Warnings: the "
+        "distinct texts wrap printed about prototypes (near-identical states, neighbouring steps, an unsure or "
+        "disagreeing black box). Near-tie: the share of visited states where the black box values the "
         "wrapper's action within 1% of its best (value-based agents only). The dueling net is the DQN's function: it tests "
         "the format and `agent.latent`, not another agent's behaviour.",
         "",
-        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | DAgger rounds | wrap time |",
-        "|---|---|---|---|---|---|---|---|",
+        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | least confidence percentile at a prototype | wrap's prototype warnings | DAgger rounds | wrap time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, a in r["agents"].items():
         for label, w in a["wraps"].items():
@@ -209,6 +225,7 @@ def report(r: dict) -> str:
                 f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
                 f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
                 f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "
+                f"{100 * min(p['confidence_percentile'] for p in w['prototypes']):.1f}% | {len({t for p in w['prototypes'] for t in p['warnings']})} | "
                 f"{rounds} (kept {w['dagger']['kept_round']}) | {w['seconds']:.0f} s |"
             )
     return "\n".join([*lines, ""])

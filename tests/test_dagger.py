@@ -4,11 +4,17 @@ of a value-based agent (the bundled SB3 DQN LunarLander, near-tied Q-values) imp
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
+import pytest
 import yaml
 from conftest import ROOT
 
+from pwconvert.manifest import load_manifest
+from pwconvert.pipeline.train import Splits
 from pwconvert.pipeline.wrap import wrap
 
 DQN = ROOT / "examples" / "lunarlander_dqn"
@@ -40,3 +46,49 @@ def test_dagger_zero_turns_it_off(tmp_path: Path) -> None:
     result = wrap(DQN / "agent.zip", _manifest(tmp_path / "m.yaml", dagger=0), tmp_path / "out")
     meta = json.loads((result.bundle / "bundle.json").read_text())
     assert meta["metrics"]["dagger"] == {"kept_round": 0, "rounds": []} and "dagger" in result.timings
+
+
+class _Visited:
+    """What run_episodes returns, reduced to what dagger() reads: two episodes of two states each."""
+
+    def __init__(self) -> None:
+        self.actions = np.zeros(4, np.int64)
+        self.episode = np.array([0, 0, 1, 1])
+        self.extras = {"latents": np.zeros((4, 3), np.float32), "reference": np.zeros(4, np.int64), "reference_outputs": np.zeros((4, 2), np.float32)}
+
+    def __len__(self) -> int:
+        return 4
+
+    def return_stats(self) -> None:
+        return None
+
+
+def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int):
+    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r]."""
+    import pwconvert.pipeline.dagger as dagger_module
+
+    scores = iter(agreement)
+    monkeypatch.setattr(dagger_module, "run_episodes", lambda *a, **k: _Visited())
+    monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(scores), "states": 4})
+    monkeypatch.setattr(dagger_module, "wrapper_policy", lambda *a, **k: None)
+    trained = iter(range(1, 100))
+    monkeypatch.setattr(dagger_module, "train_pwnet", lambda *a, **k: SimpleNamespace(model=None, seconds=0.0, name=next(trained)))
+    manifest = load_manifest(DQN / "manifest.yaml")
+    manifest = replace(manifest, training=replace(manifest.training, dagger=len(agreement) - 1, dagger_patience=patience, dagger_episodes=2))
+    first = SimpleNamespace(model=None, seconds=0.0, name=0)
+    splits = Splits(np.arange(4), np.arange(4, 6), np.arange(6, 8), "episode")
+    actions = SimpleNamespace(normalized=lambda x: x, space=None)
+    return dagger_module.dagger(first, np.zeros((2, 3)), np.eye(2), (), np.zeros((8, 3), np.float32), np.zeros(8, np.int64), splits,
+                                manifest, SimpleNamespace(q_values=True), actions)
+
+
+def test_one_dip_does_not_end_dagger(monkeypatch: pytest.MonkeyPatch) -> None:
+    result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.6, 0.8, 0.75, 0.7, 0.9], patience=2)
+    assert [r["round"] for r in result.rounds] == [0, 1, 2, 3, 4, 5]  # round 2 dips, round 3 improves; 4 and 5 end it
+    assert result.kept == 3 and result.trained.name == 3  # the wrapper measured best, trained after round 2
+
+
+def test_patience_one_stops_at_the_first_dip(monkeypatch: pytest.MonkeyPatch) -> None:
+    result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.6, 0.8], patience=1)
+    assert [r["round"] for r in result.rounds] == [0, 1, 2]
+    assert result.kept == 1 and result.trained.name == 1

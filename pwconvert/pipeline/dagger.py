@@ -4,7 +4,8 @@ Imitation on the black box's own states leaves the wrapper unsure on the states 
 those errors compound once it drives (most of all for value-based agents, whose action values are often near-tied).
 Each round the current wrapper plays fresh episodes, its on-policy agreement is measured on them before they are
 trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds stop
-when agreement no longer improves, and the most faithful wrapper measured is kept. The held-out black-box episodes
+once agreement has not improved for `training.dagger_patience` rounds in a row (a round's few episodes make its
+measurement noisy, so one dip is not the end), and the most faithful wrapper measured is kept. The held-out black-box episodes
 are never trained on, so the held-out figures and the export check stay honest.
 """
 
@@ -78,7 +79,7 @@ def dagger(
         return DaggerResult(first)
     per_round = episodes_per_round(manifest)
     rng = np.random.default_rng(config.seed)
-    current, best, best_score = first, first, None
+    current, best, best_score, misses = first, first, None, 0
     result = DaggerResult(first)
     train_rows, val_rows = [splits.train], [splits.val]
     with Progress("DAgger", total=(config.dagger + 1) * per_round, enabled=show_progress) as bar:
@@ -90,10 +91,11 @@ def dagger(
             score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values)
             stats = visited.return_stats()
             result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})
-            if not better(score["metric"], score["value"], best_score):
-                break  # no better than the wrapper kept: more rounds of the same would not help
-            best, best_score, result.kept = current, score["value"], round_
-            if round_ == config.dagger or (score["metric"] == "accuracy" and score["value"] == 1.0):
+            if better(score["metric"], score["value"], best_score):
+                best, best_score, result.kept, misses = current, score["value"], round_, 0
+            else:
+                misses += 1
+            if misses >= config.dagger_patience or round_ == config.dagger or (score["metric"] == "accuracy" and best_score == 1.0):
                 break
             new = len(latents) + np.arange(len(visited))
             latents = np.concatenate([latents, visited.extras["latents"]])
