@@ -163,6 +163,11 @@ def Percent(value: Value) -> Calc:  # noqa: N802
     return Calc(lambda v: 100 * v, (value,))
 
 
+def Rounds(rounds: Value, places: int = 1) -> Calc:  # noqa: N802
+    """A DAgger round list (bundle.json's, or a benchmark's) as README prints it: `50.7% -> 73.3% -> ...`."""
+    return Calc(lambda rs: " -> ".join(f"{100 * r['value']:.{places}f}%" for r in rs), (rounds,))
+
+
 def speedup(case: str) -> Calc:
     """Training time of the authors' loop over pwconvert's default fit (bench_fidelity, same latents, one thread)."""
     return Ratio(J(FIDELITY, f"{case}/authors_loop/seconds"), J(FIDELITY, f"{case}/pwconvert_first_fit/seconds"))
@@ -198,9 +203,11 @@ class Figure:
         return normalize(self.template.format(*(v.get() for v in self.values)))
 
     def pattern(self) -> re.Pattern[str]:
-        """The passage with any number in each placeholder: where README states these figures, whatever they are."""
+        """The passage with any number (or `a -> b -> ...` list of them: Rounds) in each placeholder: where README
+        states these figures, whatever they are."""
         parts = re.split(r"\{[^{}]*\}", normalize(self.template))
-        return re.compile(r"[-+]?[0-9][0-9.,e+-]*%?".join(re.escape(p) for p in parts))  # `{:.1%}` prints its own %
+        number = r"[-+]?[0-9][0-9.,e+-]*%?"  # `{:.1%}` prints its own %
+        return re.compile(f"{number}(?: -> {number})*".join(re.escape(p) for p in parts))
 
 
 def F(template: str, *values: Value) -> Figure:  # noqa: N802
@@ -282,16 +289,17 @@ FIGURES: list[Figure] = [
       J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
     # Value-based and unseen agents (bench_fidelity.py, bench_unseen.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
-      "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({:.1%} -> {:.1%} -> {:.1%} -> {:.1%} "
-      "measured while driving, then {:.1%}: that round's wrapper is not kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f}, short of",
+      "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({}, measured "
+      "while driving; round {}'s wrapper is kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f} against the black box's {:.1f}",
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/authors_loop/on_policy/reward/mean"),
-      *(J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/rounds/{i}/value") for i in range(5)),
+      Rounds(J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/rounds")), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/kept_round"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean")),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
+      J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
@@ -379,7 +387,6 @@ ALLOWED: dict[str, str] = {
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
     "The aim is 30x or more at no lower fidelity:": "target",
-    "short of the project's aim of a reward within 5% of the black box's": "target",
     # settings, not measurements
     "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
 }
