@@ -50,6 +50,7 @@ CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
 INIT = "wraps/init's manifest (1 prototype per action)"
 DQN_INIT = f"agents/dqn/{INIT}"
 DQN_FOUR = "agents/dqn/wraps/4 prototypes per action"
+CLASS_MEAN = "wraps/init's manifest with select: class_mean"
 A2C_INIT = f"agents/a2c/{INIT}"
 QRDQN_INIT = f"agents/qrdqn/{INIT}"
 DUELING_INIT = f"agents/dueling/{INIT}"
@@ -166,6 +167,11 @@ def Percent(value: Value) -> Calc:  # noqa: N802
 def Rounds(rounds: Value, places: int = 1) -> Calc:  # noqa: N802
     """A DAgger round list (bundle.json's, or a benchmark's) as README prints it: `50.7% -> 73.3% -> ...`."""
     return Calc(lambda rs: " -> ".join(f"{100 * r['value']:.{places}f}%" for r in rs), (rounds,))
+
+
+def least_confidence(wrap: str) -> Calc:
+    """The black box's confidence percentile at a wrap's least sure prototype (bench_unseen records each one's)."""
+    return Calc(lambda protos: min(p["confidence_percentile"] for p in protos), (J(UNSEEN, f"{wrap}/prototypes"),))
 
 
 def speedup(case: str) -> Calc:
@@ -316,6 +322,11 @@ FIGURES: list[Figure] = [
     F("as for any custom Q-network): {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
       J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
       J(UNSEEN, f"{DUELING_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{DUELING_INIT}/evaluation/black_box/mean")),
+    F("the value-based agents agree exactly a little more often (DQN {:.2%}, QR-DQN {:.2%}, the dueling net {:.2%}; A2C {:.2%}) at the same near-tie "
+      "agreement, but the black box's confidence at their least sure prototype ranks {:.1%}, {:.1%} and {:.1%} of the way up its visited states, "
+      "against {:.1%}, {:.1%} and {:.1%} with `confident`.",
+      *(J(UNSEEN, f"agents/{a}/{CLASS_MEAN}/fidelity/on_policy") for a in ("dqn", "qrdqn", "dueling", "a2c")),
+      *(least_confidence(f"agents/{a}/{wraps}") for wraps in (CLASS_MEAN, INIT) for a in ("dqn", "qrdqn", "dueling"))),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),

@@ -218,7 +218,7 @@ class TrainingConfig:
     """torch threads while training: the heads are small, and more threads collapse when another process is busy."""
     dagger: int = 6
     """DAgger rounds after the first fit: the wrapper drives, the black box labels what it visits, the heads retrain
-    on everything; rounds stop early once on-policy agreement stops improving (0: off)."""
+    on everything; rounds stop early once on-policy agreement stops improving (see `dagger_patience`; 0: off)."""
     dagger_patience: int = 2
     """DAgger stops after this many rounds in a row that measured no better than the best wrapper so far: one
     round's agreement, from a few episodes, can dip while the next round's improves again."""
