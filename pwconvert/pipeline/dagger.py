@@ -5,8 +5,8 @@ those errors compound once it drives (most of all for value-based agents, whose 
 Each round the current wrapper plays fresh episodes, its on-policy agreement is measured on them before they are
 trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds stop
 once agreement has not improved for `training.dagger_patience` rounds in a row (a round's few episodes make its
-measurement noisy, so one dip is not the end), and the most faithful wrapper measured is kept. The held-out black-box episodes
-are never trained on, so the held-out figures and the export check stay honest.
+measurement noisy, so one dip is not the end), and the most faithful wrapper measured is kept. The held-out
+black-box episodes are never trained on, so the held-out figures and the export check stay honest.
 """
 
 from __future__ import annotations
