@@ -17,6 +17,7 @@ unseen.json; UNSEEN.md is rewritten from it.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import tempfile
@@ -147,7 +148,7 @@ def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) 
 
 def with_selector(manifest: dict, selector: str) -> dict:
     """A copy of `manifest` with every prototype chosen by `selector`."""
-    out = json.loads(json.dumps(manifest))
+    out = copy.deepcopy(manifest)
     for action in out["actions"]:
         for proto in action["prototypes"]:
             proto["state"] = {"select": selector}
@@ -180,7 +181,7 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
         starter["agent"] = {**starter.get("agent", {}), **AGENT_KEYS[name]}
     manifests = {"init's manifest (1 prototype per action)": starter, "init's manifest with select: class_mean": with_selector(starter, "class_mean")}
     if extra:
-        more = yaml.safe_load(starter_manifest(agent, ENV))
+        more = copy.deepcopy(starter)
         for action in more["actions"]:
             action["prototypes"] += [{"name": f"{action['name']}, random state {k}", "weight": 1.0, "state": {"select": "random"}} for k in range(extra)]
         manifests[f"{1 + extra} prototypes per action"] = more
