@@ -113,3 +113,27 @@ def test_onnxruntime_approximations_stay_within_the_slack_the_export_assumes(op:
     x = np.concatenate([np.linspace(-60, 60, 1_000_001, dtype=np.float32), np.random.default_rng(0).uniform(-20, 20, 1_000_000).astype(np.float32)])
     y = session.run(None, {"x": x})[0]
     assert low - APPROXIMATION_SLACK < y.min() and y.max() < high + APPROXIMATION_SLACK
+
+
+def _graph(obs_dims: list, nodes: list, weights: dict[str, tuple[int, ...]]) -> onnx.ModelProto:
+    initializers = [numpy_helper.from_array(np.ones(shape, np.float32), name) for name, shape in weights.items()]
+    graph = helper.make_graph(
+        nodes, "g", [helper.make_tensor_value_info("obs", onnx.TensorProto.FLOAT, obs_dims)],
+        [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, None)], initializers,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_multiply_adds_are_counted_from_the_graphs_shapes() -> None:
+    from pwconvert.pipeline.export import multiply_adds
+
+    nodes = [
+        helper.make_node("Conv", ["obs", "kernel"], ["maps"]),  # [1,4,6,6] outputs x 3*3*3 weights each
+        helper.make_node("Flatten", ["maps"], ["flat"]),
+        helper.make_node("Gemm", ["flat", "dense"], ["hidden"]),  # 5 outputs x 144 inputs
+        helper.make_node("MatMul", ["hidden", "last"], ["out"]),  # 2 x 5
+    ]
+    model = _graph(["batch", 3, 8, 8], nodes, {"kernel": (4, 3, 3, 3), "dense": (144, 5), "last": (5, 2)})
+    assert multiply_adds(model) == 144 * 27 + 5 * 144 + 2 * 5
+    unknown = _graph(["batch", "width"], [helper.make_node("MatMul", ["obs", "last"], ["out"])], {"last": (5, 2)})
+    assert multiply_adds(unknown) is None  # a width onnx cannot infer: no count, rather than a low one

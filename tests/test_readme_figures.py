@@ -379,11 +379,13 @@ FIGURES: list[Figure] = [
     F("on one thread, heads of the paper's usual size 50 take {:.2f}x and {:.2f}x, of size 32 {:.2f}x and {:.2f}x, hence 32 in the pixel manifests.",
       J(PIXELS, "carracing/sweep_batch_1/50/ratio"), J(PIXELS, "breakout/sweep_batch_1/50/ratio"),
       J(PIXELS, "carracing/sweep_batch_1/32/ratio"), J(PIXELS, "breakout/sweep_batch_1/32/ratio")),
-    F("the pool for a graph that takes over {:.0f} us on one thread and runs at least {:.1f}x faster on the pool (the CNNs, {:.1f}-{:.1f}x in PIXELS.md), "
-      "one thread otherwise (the MLPs, {:.0f}-{:.0f} us, which the pool slows)",
-      Const("pwconvert/runtime/sessions.py", "POOL_FLOOR_US"), Const("pwconvert/runtime/sessions.py", "POOL_MARGIN"),
-      Min(pool_speedup("carracing"), pool_speedup("breakout")), Max(pool_speedup("carracing"), pool_speedup("breakout")),
-      J(RESULTS, "inference/CartPole-v1/batch_1/bundle_onnx_one_thread_us"), J(RESULTS, "inference/LunarLander-v3/batch_1/bundle_onnx_one_thread_us")),
+    F("one thread for a graph of fewer than {:,.0f} multiply-adds per call, counted from the graph so that load on the wrapping machine cannot "
+      "flip it (the MLPs, {:.0f}-{:.0f} us, which the pool slows); above that, the pool when it runs at least {:.1f}x faster (the CNNs, {:.1f}-{:.1f}x "
+      "in PIXELS.md).",
+      Const("pwconvert/runtime/sessions.py", "POOL_FLOOR_MULTIPLY_ADDS"),
+      J(RESULTS, "inference/CartPole-v1/batch_1/bundle_onnx_one_thread_us"), J(RESULTS, "inference/LunarLander-v3/batch_1/bundle_onnx_one_thread_us"),
+      Const("pwconvert/runtime/sessions.py", "POOL_MARGIN"),
+      Min(pool_speedup("carracing"), pool_speedup("breakout")), Max(pool_speedup("carracing"), pool_speedup("breakout"))),
     F("`pwconvert wrap` takes {:.1f} s (CartPole) and {:.1f} s (LunarLander) with a peak of {:.0f} and {:.0f} MB; DAgger takes {:.1f} and {:.1f} s of that",
       J(RESULTS, "wrap/cartpole/wall_seconds"), J(RESULTS, "wrap/lunarlander/wall_seconds"),
       J(RESULTS, "wrap/cartpole/peak_rss_mb_process"), J(RESULTS, "wrap/lunarlander/peak_rss_mb_process"),

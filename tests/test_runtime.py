@@ -74,7 +74,8 @@ def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wr
 
     recorded = json.loads((example_wrap.bundle / "bundle.json").read_text())
     runtime, measured = recorded["runtime"], recorded["run"]["batch_1_latency_us"]
-    assert runtime["intra_op_num_threads"] == choose_threads({1: measured["1 thread"], 0: measured["all threads"]}) == 1  # an MLP
+    work = recorded["model"]["multiply_adds"]
+    assert runtime["intra_op_num_threads"] == choose_threads({1: measured["1 thread"], 0: measured["all threads"]}, work) == 1  # an MLP
     assert runtime["execution_mode"] == "sequential"
     meta = json.loads((bundle_copy / "bundle.json").read_text())
     meta["runtime"]["intra_op_num_threads"] = 2
@@ -84,10 +85,14 @@ def test_wrap_records_the_thread_setting_it_measured_and_load_uses_it(example_wr
 
 
 @pytest.mark.parametrize(
-    ("one", "pool", "chosen"),
-    [(12.0, 30.0, 1), (12.0, 8.0, 1), (40.0, 20.0, 1), (150.0, 100.0, 0), (150.0, 145.0, 1), (250.0, 150.0, 0)],
+    ("one", "pool", "work", "chosen"),
+    [
+        (12.0, 30.0, 6_000, 1), (40.0, 20.0, 6_000, 1), (150.0, 100.0, 90_000, 1),  # an MLP keeps one thread, however timed
+        (150.0, 100.0, 3_000_000, 0), (150.0, 140.0, 3_000_000, 1), (250.0, 150.0, 14_000_000, 0),  # a CNN: the race decides
+        (150.0, 100.0, None, 0), (150.0, 140.0, None, 1),  # work unknown: the race decides
+    ],
 )
-def test_the_pool_is_chosen_only_for_slow_graphs_it_clearly_speeds_up(one: float, pool: float, chosen: int) -> None:
+def test_the_pool_is_chosen_only_for_heavy_graphs_it_clearly_speeds_up(one: float, pool: float, work: int | None, chosen: int) -> None:
     from pwconvert.runtime.sessions import choose_threads
 
-    assert choose_threads({1: one, 0: pool}) == chosen
+    assert choose_threads({1: one, 0: pool}, work) == chosen

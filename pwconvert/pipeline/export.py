@@ -90,6 +90,44 @@ def export_policy(black_box: BlackBox, policy: ExportedPolicy, metadata: dict[st
     return model
 
 
+def multiply_adds(model: onnx.ModelProto) -> int | None:
+    """Multiply-adds in one batch-1 call of `model` (MatMul, Gemm, Conv, ConvTranspose), from onnx's shape
+    inference; None when a shape stays unknown. A deterministic measure of the work behind the thread choice."""
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    for graph_input in probe.graph.input:
+        dims = graph_input.type.tensor_type.shape.dim
+        if len(dims) and not dims[0].HasField("dim_value"):
+            dims[0].dim_value = 1  # the batch
+    del probe.graph.value_info[:]  # shapes recorded with a symbolic batch would be kept as they are
+    for graph_output in probe.graph.output:
+        graph_output.type.tensor_type.ClearField("shape")
+    try:
+        probe = onnx.shape_inference.infer_shapes(probe, data_prop=True)
+    except onnx.shape_inference.InferenceError:
+        return None
+    shapes = {t.name: list(t.dims) for t in probe.graph.initializer}
+    for info in (*probe.graph.input, *probe.graph.value_info, *probe.graph.output):
+        shapes[info.name] = [d.dim_value if d.HasField("dim_value") else None for d in info.type.tensor_type.shape.dim]
+    total = 0
+    for node in probe.graph.node:
+        if node.op_type not in ("MatMul", "Gemm", "Conv", "ConvTranspose"):
+            continue
+        first, weight, out = (shapes.get(name) for name in (node.input[0], node.input[1], node.output[0]))
+        if any(shape is None or not shape or None in shape for shape in (first, weight, out)):
+            return None
+        if node.op_type == "MatMul":
+            total += int(np.prod(out)) * first[-1]
+        elif node.op_type == "Gemm":
+            transposed = any(a.name == "transA" and a.i for a in node.attribute)
+            total += int(np.prod(out)) * (first[0] if transposed else first[-1])
+        elif node.op_type == "Conv":
+            total += int(np.prod(out)) * int(np.prod(weight[1:]))
+        else:  # ConvTranspose: every input element meets every kernel weight of its group
+            total += int(np.prod(first)) * int(np.prod(weight[1:]))
+    return total
+
+
 @dataclass(frozen=True)
 class ExportCheck:
     max_abs_diff: dict[str, float]

@@ -57,6 +57,7 @@ class WrapRun:
     evaluation: dict[str, Any] | None
     session_options: dict[str, Any]
     latencies: dict[str, float]
+    multiply_adds: int | None
     familiarity: dict[str, Any]
     requires: dict[str, Any]
     """The oldest ONNX runtime the graph needs (runtime.contract.runtime_requirements)."""
@@ -175,6 +176,7 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
             },
             "similarity_eps": eps,
             "max_similarity": math.log(1.0 / eps),
+            "multiply_adds": run.multiply_adds,
         },
         "runtime": run.session_options,
         "familiarity": run.familiarity,

@@ -38,6 +38,7 @@ from pwconvert.pipeline.export import (
     LatentProbe,
     check_export,
     export_policy,
+    multiply_adds,
 )
 from pwconvert.pipeline.fidelity import on_policy
 from pwconvert.pipeline.load import SPLIT_PROBE_STATES, batchnorm_warnings, check_against_env
@@ -179,7 +180,8 @@ def wrap(
         probe = LatentProbe(model)
         export_check = check_export(probe, black_box, policy, data.obs[_spread(splits.test, CHECK_STATES)])
         graph = model.SerializeToString()  # the bytes every session of this wrap is made from
-        session_options, latencies = tune_session_options(graph, observation.shape)
+        work = multiply_adds(model)
+        session_options, latencies = tune_session_options(graph, observation.shape, work)
         familiarity = _calibrate_familiarity(probe, data, splits, manifest.evaluation.familiarity_target)
         requires = runtime_requirements(model.ir_version, max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), onnxruntime.__version__)
 
@@ -190,7 +192,7 @@ def wrap(
 
     run = WrapRun(
         manifest, observation, actions, black_box, split_diff, data, splits, prototypes, weights, first, rounds, trained, policy, probe,
-        export_check, evaluation, session_options, latencies, familiarity, requires, warnings, clarity,
+        export_check, evaluation, session_options, latencies, work, familiarity, requires, warnings, clarity,
     )
     meta = bundle_meta(run)
     recording = None  # offline (no environment to drive): no episode, so no viewer.html or replay.mp4

@@ -32,20 +32,24 @@ def make_session(model: bytes | str | Path, settings: dict[str, Any] | None = No
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
-POOL_FLOOR_US = 50.0
-"""Graphs faster than this on one thread keep one thread (MLP policies take 5-20 us, where the pool's hand-offs
-cost more than they save); slower ones (CNNs: 100-250 us here) take the pool when it is POOL_MARGIN faster."""
-POOL_MARGIN = 1.1
-"""The choice is recorded in bundle.json, and two wraps of the same inputs must give the same bundle: both tests
-sit far from where timing noise on a shared machine (+-30% here) could flip them (CNN bundles measure 1.4-1.6x)."""
+POOL_FLOOR_MULTIPLY_ADDS = 2_000_000
+"""Graphs with less work than this per batch-1 call keep one thread without a race: MLP policies, where the pool's
+hand-offs cost more than they save. The floor is counted from the graph, not timed, so that load on the wrapping
+machine cannot flip it (a timed floor did: a busy machine made an MLP look slow enough for the pool)."""
+POOL_MARGIN = 1.2
+"""Above the floor (CNNs), the pool when it is this much faster than one thread at batch 1. The choice is recorded in
+bundle.json, and two wraps of the same inputs should give the same bundle: the margin sits far from 1, where timing
+noise on a shared machine would flip it."""
 
 
-def choose_threads(measured: dict[int, float]) -> int:
-    """1, or 0 for onnxruntime's pool, from batch-1 latencies keyed by thread setting."""
-    return 0 if measured[1] > POOL_FLOOR_US and measured[1] > POOL_MARGIN * measured[0] else 1
+def choose_threads(measured: dict[int, float], multiply_adds: int | None) -> int:
+    """1, or 0 for onnxruntime's pool, from batch-1 latencies keyed by thread setting and the graph's work per call
+    (None: not known, so the race alone decides)."""
+    heavy = multiply_adds is None or multiply_adds >= POOL_FLOOR_MULTIPLY_ADDS
+    return 0 if heavy and measured[1] > POOL_MARGIN * measured[0] else 1
 
 
-def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: float = 0.3) -> tuple[dict[str, Any], dict[str, float]]:
+def tune_session_options(model: bytes, obs_shape: tuple[int, ...], multiply_adds: int | None, seconds: float = 0.3) -> tuple[dict[str, Any], dict[str, float]]:
     """SESSION_OPTIONS with the thread count (1, or onnxruntime's pool) for this graph, and the batch-1 latencies (us).
 
     One thread wins for small (MLP) graphs; the pool wins clearly for CNNs (see choose_threads). Each session is
@@ -69,7 +73,7 @@ def tune_session_options(model: bytes, obs_shape: tuple[int, ...], seconds: floa
     for _ in range(rounds):  # the fastest block of each: other work on the machine only ever adds time
         for threads, session in sessions.items():
             measured[threads] = min(measured[threads], block(session, seconds / (3 * rounds)))
-    return {**SESSION_OPTIONS, "intra_op_num_threads": choose_threads(measured)}, {"1 thread": measured[1], "all threads": measured[0]}
+    return {**SESSION_OPTIONS, "intra_op_num_threads": choose_threads(measured, multiply_adds)}, {"1 thread": measured[1], "all threads": measured[0]}
 
 
 def input_dtype(session: ort.InferenceSession) -> np.dtype:
