@@ -31,10 +31,11 @@ def write_manifest(path: Path, **overrides: object) -> Path:
 
 
 def quick_manifest(path: Path, **overrides: object) -> Path:
-    """A fast CartPole manifest (few episodes and epochs) for tests that exercise the pipeline, not its quality."""
+    """A fast CartPole manifest (few episodes and epochs, no DAgger) for tests that exercise the pipeline, not its
+    quality; tests of DAgger turn it on in their own `training`."""
     base = {
         "data": {"episodes": 6, "seed": 0},
-        "training": {"prototype_size": 8, "epochs": 3, "batch_size": 256, "seed": 0},
+        "training": {"prototype_size": 8, "epochs": 3, "batch_size": 256, "seed": 0, "dagger": 0},
         "evaluation": {"episodes": 2},
     }
     base.update(overrides)
