@@ -36,9 +36,9 @@ from reference_trainer import accuracy, train_reference  # noqa: E402
 EPISODES = 30
 REFERENCE_EPOCHS = 100
 THREAD_REPEATS = 3
-VALUE_SEEDS = 3
+VALUE_SEEDS = 5
 """Training seeds for value-based agents' held-out comparison: near-tied action values make one fit's held-out
-accuracy vary by several points from seed to seed, for both trainers."""
+accuracy vary by several points from seed to seed, for both trainers, so the means come with their standard errors."""
 
 
 def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]:
@@ -141,7 +141,8 @@ def _seeds(data, first, ref_held_out: float, ref_seconds: float) -> dict:
         rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
     for trainer in ("pwconvert_first_fit", "authors_loop"):
         scores = [r["held_out"] for r in rows[trainer]]
-        rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "min": min(scores), "max": max(scores),
+        rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5,
+                                   "min": min(scores), "max": max(scores),
                                    "seconds": statistics.mean(r["seconds"] for r in rows[trainer])}
     return rows
 
@@ -233,12 +234,12 @@ def report(r: dict) -> str:
         lines.append(f"- {name}: {c['authors_loop']['seconds'] / c['pwconvert_first_fit']['seconds']:.0f}x")
     seeded = {name: c["seeds"] for name, c in r["cases"].items() if "seeds" in c}
     if seeded:
-        lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean, min-max; the rows above are the first seed):", "",
+        lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean ± standard error, min-max; the rows above are the first seed):", "",
                   "| agent | seeds | authors' loop | pwconvert default fit | mean time: authors / ours |", "|---|---|---|---|---|"]
         for name, sd in seeded.items():
             a, b = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"]
-            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {_pct(a['held_out'])} ({_pct(a['min'])}-{_pct(a['max'])}) | "
-                         f"{_pct(b['held_out'])} ({_pct(b['min'])}-{_pct(b['max'])}) | {a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
+            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {_pct(a['held_out'])} ± {_pct(a['standard_error'])} ({_pct(a['min'])}-{_pct(a['max'])}) | "
+                         f"{_pct(b['held_out'])} ± {_pct(b['standard_error'])} ({_pct(b['min'])}-{_pct(b['max'])}) | {a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
     lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
     for name, c in r["cases"].items():
         path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])

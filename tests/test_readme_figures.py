@@ -339,12 +339,14 @@ FIGURES: list[Figure] = [
     # Performance (benchmarks/run.py, bench_fidelity.py, bench_pixels.py)
     F("`python benchmarks/run.py` (about {:.1f} minutes here)", Minutes(J(RESULTS, "benchmark_seconds"))),
     F("pwconvert's default fit takes {:.0f}x (CartPole PPO), {:.0f}x (LunarLander PPO), {:.0f}x (LunarLander DQN) and {:.0f}x (the dueling net) "
-      "less time. Its held-out accuracy is {:.2%} against the authors' {:.2%} on LunarLander PPO; on the DQN, whose near-tied values make a fit's "
-      "accuracy vary by seed, it is {:.2%} against {:.2%} (the mean over {} training seeds; {:.2%} after DAgger).",
+      "less time. Its held-out accuracy is {:.2%} against the authors' {:.2%} on LunarLander PPO (one seed); on the DQN, whose near-tied values make "
+      "a fit's accuracy vary by seed, it is {:.2%} against {:.2%} (the mean over {} training seeds, standard errors {:.2%} and {:.2%}; {:.2%} after "
+      "DAgger).",
       speedup(CARTPOLE_PPO), speedup(LUNAR_PPO), speedup(LUNAR_DQN), speedup(DUELING),
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out"),
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/held_out"),
-      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/standard_error"),
+      J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/standard_error"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
