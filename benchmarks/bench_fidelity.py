@@ -134,16 +134,12 @@ def _seeds(data, first, ref_held_out: float, ref_seconds: float) -> dict:
     rows = {"seeds": [config.seed + k for k in range(VALUE_SEEDS)],
             "pwconvert_first_fit": [{"held_out": first.fidelity["test"], "seconds": first.seconds}],
             "authors_loop": [{"held_out": ref_held_out, "seconds": ref_seconds}]}
-    rows["pwconvert_raw_axes"] = []
-    for seed in rows["seeds"]:
-        if seed != config.seed:
-            fit = _train(data, replace(config, seed=seed))
-            rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
-            model, seconds = _authors_loop(data, seed)
-            rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
-        fit = _train_raw_axes(data, replace(config, seed=seed))
-        rows["pwconvert_raw_axes"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
-    for trainer in ("pwconvert_first_fit", "authors_loop", "pwconvert_raw_axes"):
+    for seed in rows["seeds"][1:]:
+        fit = _train(data, replace(config, seed=seed))
+        rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
+        model, seconds = _authors_loop(data, seed)
+        rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
+    for trainer in ("pwconvert_first_fit", "authors_loop"):
         scores = [r["held_out"] for r in rows[trainer]]
         rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5,
                                    "min": min(scores), "max": max(scores),
@@ -155,20 +151,6 @@ def _train(data, config):
     from pwconvert.pipeline.train import train_pwnet
 
     return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions)
-
-
-def _train_raw_axes(data, config):
-    """The default fit with the heads trained on z itself, not on its principal axes: what the axes change."""
-    import numpy as np
-
-    from pwconvert.pipeline import train
-
-    axes = train.principal_axes
-    train.principal_axes = lambda latents: np.eye(latents.shape[1], dtype=np.float32)
-    try:
-        return _train(data, config)
-    finally:
-        train.principal_axes = axes
 
 
 def _threads(data) -> dict:
@@ -253,14 +235,11 @@ def report(r: dict) -> str:
     seeded = {name: c["seeds"] for name, c in r["cases"].items() if "seeds" in c}
     if seeded:
         lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean ± standard error, min-max; the rows above are the first seed):", "",
-                  "| agent | seeds | authors' loop | pwconvert default fit | the same fit on z's own axes | mean time: authors / ours |", "|---|---|---|---|---|---|"]
-        spread = lambda m: f"{_pct(m['held_out'])} ± {_pct(m['standard_error'])} ({_pct(m['min'])}-{_pct(m['max'])})"  # noqa: E731
+                  "| agent | seeds | authors' loop | pwconvert default fit | mean time: authors / ours |", "|---|---|---|---|---|"]
         for name, sd in seeded.items():
             a, b = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"]
-            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {spread(a)} | {spread(b)} | {spread(sd['pwconvert_raw_axes_mean'])} | "
-                         f"{a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
-        lines += ["", "pwconvert trains the heads' first layer on the latents' principal axes for discrete actions and folds them back; "
-                  "the last trainer column is the same fit on z's own coordinates (the trainer before that change)."]
+            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {_pct(a['held_out'])} ± {_pct(a['standard_error'])} ({_pct(a['min'])}-{_pct(a['max'])}) | "
+                         f"{_pct(b['held_out'])} ± {_pct(b['standard_error'])} ({_pct(b['min'])}-{_pct(b['max'])}) | {a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
     lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
     for name, c in r["cases"].items():
         path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])

@@ -2,12 +2,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from pwconvert.manifest import TrainingConfig
 from pwconvert.pipeline.actions import ActionMap
-from pwconvert.pipeline.model import PWNet
-from pwconvert.pipeline.train import _fold, principal_axes, split_rows, train_pwnet
+from pwconvert.pipeline.train import split_rows, train_pwnet
 from pwconvert.spaces import ActionSpace
 
 DISCRETE = ActionSpace("discrete", 3)
@@ -95,44 +93,6 @@ def test_rescaled_actions_are_learned_before_the_affine_map_and_scored_in_env_un
     result = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, wide)
     narrow = train_pwnet(z[:2], np.array([[1.0, -1.0]], np.float32), ("tanh",), z, targets, splits, config, ActionMap(BOX))
     assert result.fidelity["test"] == pytest.approx(4 * narrow.fidelity["test"], rel=1e-3)  # scale 2: MSE x 4
-
-
-def test_principal_axes_decorrelate_the_latents_and_drop_dead_units() -> None:
-    rng = np.random.default_rng(0)
-    mixed = rng.normal(size=(2000, 3)) * [4.0, 1.0, 0.1] @ rng.normal(size=(3, 6))  # 3 factors in 6 correlated units
-    z = np.concatenate([mixed, np.zeros((2000, 2))], axis=1) + 5.0  # two dead units, constant
-    axes = principal_axes(z.astype(np.float32))
-    assert axes.shape == (8, 3)
-    spread = np.cov((z @ axes).T, bias=True)
-    np.testing.assert_allclose(spread, np.diag(np.diag(spread)), atol=1e-4)
-    assert spread[0, 0] == pytest.approx(1.0, rel=1e-4) and spread[0, 0] > spread[1, 1] > spread[2, 2] > 0
-
-
-def test_heads_trained_in_principal_axes_fold_into_the_same_function_over_z() -> None:
-    z, _ = _clusters()
-    z = np.concatenate([z, z[:, :4] + 0.01 * z[:, 4:8]], axis=1)  # correlated units
-    axes = torch.as_tensor(principal_axes(z))
-    torch.manual_seed(0)
-    rotated = PWNet(torch.as_tensor(z[:3]) @ axes, torch.eye(3), (), 8, 1e-5)
-    folded = _fold(rotated, axes, z[:3])
-    assert folded.heads.w1.shape == (3, z.shape[1], 8)
-    with torch.no_grad():
-        expected, _ = rotated(torch.as_tensor(z) @ axes)
-        values, _ = folded(torch.as_tensor(z))
-    np.testing.assert_allclose(values.numpy(), expected.numpy(), rtol=1e-4, atol=1e-4)
-
-
-def test_a_warm_start_continues_from_the_folded_heads() -> None:
-    """DAgger's rounds start from the last round's heads: re-expressed in this fit's axes, nothing is lost."""
-    z, labels = _clusters()
-    first = _fit(z, labels, DISCRETE, epochs=2)
-    episode = np.repeat(np.arange(len(z) // 100), 100)
-    splits = split_rows(episode, 0.2, 0.1, 0)
-    protos = np.stack([z[splits.train][labels[splits.train] == a][0] for a in range(3)])
-    config = TrainingConfig(prototype_size=8, epochs=1, batch_size=128, seed=1, lr=0.0)
-    again = train_pwnet(protos, np.eye(3, dtype=np.float32), (), z, labels, splits, config, ActionMap(DISCRETE), start=first.model)
-    with torch.no_grad():
-        np.testing.assert_allclose(again.model(torch.as_tensor(z))[0].numpy(), first.model(torch.as_tensor(z))[0].numpy(), rtol=1e-4, atol=1e-4)
 
 
 def _fit_with(config: TrainingConfig, latents: np.ndarray, targets: np.ndarray):

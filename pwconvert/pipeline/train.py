@@ -3,10 +3,6 @@
 Loss as in the paper: cross-entropy against the black box's action for discrete action spaces, MSE against
 its action for continuous ones. Data is split by episode, so the held-out fidelity is measured on whole
 episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
-
-For discrete actions the heads' first layer is trained on the latents expressed in their principal axes and
-folded back afterwards (`principal_axes`): the trained function is an ordinary PW-Net over z, and Adam, whose
-step is per coordinate, no longer fights latents whose units are strongly correlated (benchmarks/FIDELITY.md).
 """
 
 from __future__ import annotations
@@ -112,36 +108,6 @@ def _better(metric: str, score: tuple[float, float], best: tuple[float, float] |
     return score[1] < best[1]
 
 
-AXIS_FLOOR = 1e-9
-"""Principal axes whose variance is below this fraction of the widest's carry no signal (dead units) and are dropped."""
-
-
-def principal_axes(latents: np.ndarray) -> np.ndarray:
-    """(L, k): the latents' principal axes with variance, each scaled so the widest has unit spread.
-
-    z @ axes is a rotation of z (not centred: the mean stays in the data, as the heads' normalisation expects it)
-    onto axes along which the training latents are uncorrelated; axes without variance are left out, so the
-    folded heads ignore directions the training data never moved in.
-    """
-    centred = latents.astype(np.float64) - latents.mean(axis=0)
-    variance, vectors = np.linalg.eigh(centred.T @ centred / max(1, len(latents)))
-    order = np.argsort(variance)[::-1]
-    variance, vectors = variance[order], vectors[:, order]
-    if variance[0] <= 0:
-        return np.eye(latents.shape[1], dtype=np.float32)
-    kept = variance > AXIS_FLOOR * variance[0]
-    return (vectors[:, kept] / math.sqrt(variance[0])).astype(np.float32)
-
-
-def _fold(model: PWNet, axes: torch.Tensor, prototype_latents: np.ndarray) -> PWNet:
-    """The same function as `model` (trained on z @ axes) as a PW-Net over z."""
-    folded = PWNet(torch.as_tensor(prototype_latents), model.weights, model.activations, model.heads.size, model.eps)
-    state = {name: value.detach().clone() for name, value in model.heads.state_dict().items()}
-    state["w1"] = axes @ state["w1"]
-    folded.heads.load_state_dict(state)
-    return folded
-
-
 IMPROVEMENT = 1e-3
 """A validation loss counts as improved when it falls below the best so far by this fraction."""
 
@@ -179,25 +145,16 @@ def train_pwnet(
         started = time.perf_counter()
         torch.manual_seed(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
-        discrete = actions.space.discrete
-        axes = torch.as_tensor(principal_axes(latents[splits.train])) if discrete else None
-
-        def rotate(x: np.ndarray) -> torch.Tensor:
-            x = torch.as_tensor(x, dtype=torch.float32)
-            return x if axes is None else x @ axes
-
-        model = PWNet(rotate(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
+        model = PWNet(torch.as_tensor(prototype_latents), torch.as_tensor(weights), activations, config.prototype_size, config.eps)
         if start is not None:
-            state = start.heads.state_dict()
-            if axes is not None:
-                state = {**state, "w1": torch.linalg.pinv(axes) @ state["w1"]}
-            model.heads.load_state_dict(state)
+            model.heads.load_state_dict(start.heads.state_dict())
         optimizer = torch.optim.Adam(model.heads.parameters(), lr=config.lr, fused=True)  # one kernel for all parameters
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
-        z = rotate(latents)
+        z = torch.as_tensor(latents, dtype=torch.float32)
         y = torch.as_tensor(targets)
         z_train, y_train = z[splits.train], y[splits.train]
         z_val, y_val = z[splits.val], y[splits.val]
+        discrete = actions.space.discrete
         metric = "accuracy" if discrete else "mse"
         history: list[dict[str, float]] = []
         best_score, best_epoch, best_state = None, 0, None
@@ -248,9 +205,6 @@ def train_pwnet(
             model.heads.load_state_dict(best_state)
         else:
             best_epoch = epoch
-        if axes is not None:
-            model, z = _fold(model, axes, prototype_latents), torch.as_tensor(latents, dtype=torch.float32)
-            z_train, z_val = z[splits.train], z[splits.val]
         model.eval()
         model.cache_prototypes()
         scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
