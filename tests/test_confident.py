@@ -162,3 +162,12 @@ def test_a_prototype_where_the_black_box_is_unsure_or_disagrees_is_warned_about(
     unsure, wrong = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 200)), data, np.arange(400), DISCRETE, OBS))
     assert unsure["confidence_percentile"] < scores.UNSURE_SHARE and "the black box is unsure there" in unsure["warnings"][0]
     assert "chooses action 0 there, not the action it stands for" in wrong["warnings"][0]
+
+
+def test_a_prototype_of_an_action_the_black_box_never_chose_says_so(tmp_path: Path) -> None:
+    """An agent that never takes an action: the fix is not a surer state (there is none), so the warning says what is."""
+    obs, latents, outputs = _random()
+    outputs[:, 0] = np.abs(outputs[:, 0]) + 1.0 + outputs[:, 1]  # action 0 everywhere
+    data = _trajectories(obs, latents, outputs)
+    _, never = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 200)), data, np.arange(400), DISCRETE, OBS))
+    assert "never chose action 1 in the collected data" in never["warnings"][0] and "confident" not in never["warnings"][0]

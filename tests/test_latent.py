@@ -62,7 +62,7 @@ def test_a_dueling_net_has_no_linear_split_and_the_error_suggests_its_features(d
     assert caught.value.suggestion == "features"
 
 
-@pytest.mark.parametrize("kind", ["dueling-torchscript", "batchnorm-state-dict", "dueling-onnx-tensor"])
+@pytest.mark.parametrize("kind", ["dueling-torchscript", "batchnorm-state-dict", "dueling-onnx-tensor", "dueling-onnx-dynamo-module"])
 def test_split_at_the_latent_reproduces_the_agent_on_real_states(kind: str, dueling_script: Path, batchnorm_weights: Path, tmp_path: Path) -> None:
     observation, space = _spaces()
     obs = _states()
@@ -70,6 +70,11 @@ def test_split_at_the_latent_reproduces_the_agent_on_real_states(kind: str, duel
         agent, path, spec = DuelingAgent().eval(), dueling_script, AgentSpec(latent="features")
     elif kind == "batchnorm-state-dict":
         agent, path, spec = BatchNormAgent().eval(), batchnorm_weights, AgentSpec(latent="features", factory="agents_for_tests:build_batchnorm_agent")
+    elif kind == "dueling-onnx-dynamo-module":  # torch's default exporter: module paths only in the nodes' metadata
+        agent, path = DuelingAgent().eval(), tmp_path / "dueling.onnx"
+        torch.onnx.export(agent, (torch.zeros(2, 4),), str(path), input_names=["state"], output_names=["q"], dynamic_shapes=({0: torch.export.Dim("n")},))
+        assert not any(n.name.startswith("/") for n in onnx.load(str(path)).graph.node)
+        spec = AgentSpec(latent="features")
     else:  # an ONNX agent names the tensor itself
         agent, path = DuelingAgent().eval(), tmp_path / "dueling.onnx"
         torch.onnx.export(agent, (torch.zeros(2, 4),), str(path), input_names=["state"], output_names=["q"],

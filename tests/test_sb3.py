@@ -162,8 +162,8 @@ def test_vecnormalize_statistics_join_the_graph(tmp_path: Path) -> None:
     theirs, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
     ours, _ = black_box.act(obs, black_box.action_map(space))
     np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-4)
-    without, _ = load_black_box(tmp_path / "ppo.zip", AgentSpec(), observation).act(obs, black_box.action_map(space))
-    assert not np.allclose(without, theirs, atol=1e-3)  # the statistics matter
+    with pytest.raises(AgentError, match="trained inside VecNormalize.*--vecnormalize FILE"):  # without them it acts otherwise
+        load_black_box(tmp_path / "ppo.zip", AgentSpec(), observation)
 
     marker = tmp_path / "pwned"
     (tmp_path / "evil.pkl").write_bytes(evil_pickle(marker))
@@ -178,6 +178,46 @@ def test_vecnormalize_statistics_join_the_graph(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     meta = json.loads((tmp_path / "out" / "pendulum.pwnet" / "bundle.json").read_text())
     assert meta["source_agent"]["details"]["vecnormalize_sha256"]
+
+    bundle = str(tmp_path / "out" / "pendulum.pwnet")
+    check = ["evaluate", bundle, "--agent", str(tmp_path / "ppo.zip"), "--episodes", "1", "--no-progress"]
+    result = runner.invoke(app, check)  # the agent checked without the statistics it was wrapped with
+    assert result.exit_code == 2 and "wrapped with VecNormalize statistics" in result.output, result.output
+    other = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), norm_obs=True)
+    other.save(tmp_path / "other.pkl")
+    result = runner.invoke(app, [*check, "--vecnormalize", str(tmp_path / "other.pkl")])
+    assert result.exit_code == 2 and "not the statistics" in result.output, result.output
+    result = runner.invoke(app, [*check, "--vecnormalize", str(tmp_path / "vecnormalize.pkl")])
+    assert result.exit_code == 0, result.output
+
+    for command in (["init", str(tmp_path / "ppo.zip"), "--env", "Pendulum-v1", "-o", str(tmp_path / "init.yaml")], ["inspect", str(tmp_path / "ppo.zip"), "--env", "Pendulum-v1"]):
+        result = runner.invoke(app, command)
+        assert result.exit_code == 2 and "trained inside VecNormalize" in result.output, result.output
+        result = runner.invoke(app, [*command, "--vecnormalize", str(tmp_path / "vecnormalize.pkl")])
+        assert result.exit_code == 0, result.output
+        assert command[0] != "inspect" or "VecNormalize" in result.output
+
+
+def test_vecnormalize_of_rewards_only_is_confirmed_by_its_file(tmp_path: Path) -> None:
+    """norm_obs=False: the zip alone cannot tell, the file says the policy saw the environment's own observations."""
+    import gymnasium as gym
+    from stable_baselines3 import A2C
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("CartPole-v1")]), norm_obs=False, norm_reward=True)
+    model = A2C("MlpPolicy", venv, n_steps=8, seed=0, verbose=0).learn(64)
+    model.save(tmp_path / "a2c.zip")
+    venv.save(tmp_path / "vecnormalize.pkl")
+    spec = EnvSpec("CartPole-v1")
+    observation, space = spaces_of(make_env(spec), spec)
+    with pytest.raises(AgentError, match="trained inside VecNormalize"):
+        load_black_box(tmp_path / "a2c.zip", AgentSpec(), observation)
+    black_box = load_black_box(tmp_path / "a2c.zip", AgentSpec(), observation, vecnormalize=tmp_path / "vecnormalize.pkl")
+    assert black_box.details["preprocessing"] == "flatten" and black_box.details["vecnormalize_sha256"]
+    obs = _states("CartPole-v1")
+    theirs, _ = model.predict(obs, deterministic=True)
+    ours, _ = black_box.act(obs, black_box.action_map(space))
+    np.testing.assert_array_equal(ours, theirs)
 
 
 def test_unsupported_policies_are_explained(sb3_zoo, tmp_path: Path) -> None:

@@ -119,6 +119,26 @@ def load_black_box(
     return black_box
 
 
+def check_vecnormalize(source: dict[str, Any], vecnormalize: str | Path | None, bundle: str | Path) -> None:
+    """The agent a bundle is checked against must see the observations it saw at wrap time: the same VecNormalize
+    statistics (bundle.json's source_agent.details.vecnormalize_sha256), or none when it was wrapped without."""
+    from pwconvert.runtime.integrity import sha256_file
+
+    recorded = (source.get("details") or {}).get("vecnormalize_sha256")
+    if recorded and vecnormalize is None:
+        raise AgentError(
+            f"{bundle} was wrapped with VecNormalize statistics (sha256 {recorded[:12]}...); without them the agent sees other "
+            "observations than it did then. Pass the same file as --vecnormalize."
+        )
+    if not recorded and vecnormalize is not None:
+        raise AgentError(f"{bundle} was wrapped without VecNormalize statistics; leave --vecnormalize out, or wrap again with them.")
+    if recorded and Path(vecnormalize).is_file() and sha256_file(Path(vecnormalize)) != recorded:
+        raise AgentError(
+            f"--vecnormalize {vecnormalize}: not the statistics {bundle} was wrapped with (its sha256 is {sha256_file(Path(vecnormalize))[:12]}..., "
+            f"the bundle records {recorded[:12]}...). Pass the file used at wrap time."
+        )
+
+
 def preprocessing_plan(env: EnvSpec, observation: ObservationSpace) -> Plan | None:
     """env.preprocess and env.stack checked against the environment's observations (None: none declared)."""
     return _plan(env.preprocess, env.stack, observation)
@@ -145,14 +165,15 @@ def _load(path: str | Path, spec: AgentSpec, observation: ObservationSpace | Non
 
 
 def load_or_suggest(
-    path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False, env: EnvSpec | None = None
+    path: str | Path, spec: AgentSpec, observation: ObservationSpace | None, trust: bool = False, env: EnvSpec | None = None,
+    vecnormalize: str | Path | None = None,
 ) -> tuple[BlackBox, str | None]:
     """For `inspect` and `init`: the black box as `spec` says, or, when it has no final linear layer and names
     neither agent.head nor agent.latent, split at the suggested latent (returned, for the user to confirm); `env`'s
     declared preprocessing, if any, is composed in front (as in load_black_box)."""
     try:
-        return load_black_box(path, spec, observation, trust, env=env), None
+        return load_black_box(path, spec, observation, trust, vecnormalize, env=env), None
     except NoLinearHead as exc:
         if exc.suggestion is None or spec.head is not None or spec.latent is not None:  # latent: a layer or {output: N}
             raise
-        return load_black_box(path, replace(spec, latent=exc.suggestion), observation, trust, env=env), exc.suggestion
+        return load_black_box(path, replace(spec, latent=exc.suggestion), observation, trust, vecnormalize, env=env), exc.suggestion

@@ -20,7 +20,7 @@ PROBE_STATES = 256
 
 def inspect_agent(
     path: Path, env_id: str | None = None, head: str | None = None, trust: bool = False, factory: str | None = None, latent: str | None = None,
-    manifest: Path | None = None, output: int | None = None,
+    manifest: Path | None = None, output: int | None = None, vecnormalize: Path | None = None,
 ) -> dict[str, Any]:
     """Format, linear layers, latent candidates, the split, latent size and spaces; the split is checked on states.
 
@@ -43,7 +43,7 @@ def inspect_agent(
         env = make_env(env_spec)
         observation, action_space = spaces_of(env, env_spec)
         env.close()
-    black_box, suggested = load_or_suggest(path, spec, observation, trust, env=env_spec)
+    black_box, suggested = load_or_suggest(path, spec, observation, trust, env=env_spec, vecnormalize=vecnormalize)
     shown = f"{{output: {suggested['output']}}}" if isinstance(suggested, dict) else suggested
     note = f"no final linear layer; shown split at the suggested agent.latent: {shown} (put it in the manifest)" if suggested else None
     if env_id is not None:

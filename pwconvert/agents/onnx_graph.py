@@ -9,6 +9,7 @@ computes after it (a dueling combination, several branches, quantiles) stays the
 
 from __future__ import annotations
 
+import ast
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,16 +118,29 @@ class LatentCandidate:
         return f"'{self.name}' ({' x '.join(map(str, self.shape)) or 'scalar'})"
 
 
-def module_of(node_name: str) -> str:
-    """The module path a node came from, from its exported name ('' for the top-level module's own ops).
+NAME_SCOPES = "pkg.torch.onnx.name_scopes"
+"""Where torch's dynamo exporter records a node's module scopes: "['', 'features', 'features.0', 'linear']"."""
 
-    The TorchScript exporter names a scripted module's nodes by child names (`/features/0/Gemm`) and a traced or
-    dynamo-exported one's by full paths (`/features/features.0/Gemm`); both give `features.0`.
+
+def module_of(node: onnx.NodeProto) -> str:
+    """The module path a node came from ('' for the top-level module's own ops).
+
+    The TorchScript exporter names a scripted module's nodes by child names (`/features/0/Gemm`) and a traced one's
+    by full paths (`/features/features.0/Gemm`); both give `features.0`. The dynamo exporter names nodes by op
+    (`node_linear`) and keeps the module scopes, ending with the op's own name, in the node's metadata.
     """
-    if not node_name.startswith("/"):
+    for prop in node.metadata_props:
+        if prop.key == NAME_SCOPES:
+            try:
+                scopes = ast.literal_eval(prop.value)
+            except (ValueError, SyntaxError):
+                break
+            if isinstance(scopes, list) and all(isinstance(scope, str) for scope in scopes):
+                return scopes[-2] if len(scopes) >= 3 else ""
+    if not node.name.startswith("/"):
         return ""
     path = ""
-    for part in node_name.split("/")[1:-1]:
+    for part in node.name.split("/")[1:-1]:
         path = part if not path or part.startswith(path + ".") else f"{path}.{part}"
     return path
 
@@ -144,7 +158,7 @@ def latent_candidates(model: onnx.ModelProto) -> list[LatentCandidate]:
     inferred = onnx.shape_inference.infer_shapes(model)
     consumers = _consumers(model)
     graph_outputs = {o.name for o in model.graph.output}
-    paths = {node.name: module_of(node.name) for node in model.graph.node}
+    paths = {node.name: module_of(node) for node in model.graph.node}
     inside = lambda module, node: paths[node.name] == module or paths[node.name].startswith(module + ".")  # noqa: E731
     leaving: dict[str, list[str]] = {}
     for node in model.graph.node:

@@ -60,20 +60,23 @@ def _fields(obj: Any) -> dict[str, Any]:
     return state if isinstance(state, dict) else {}
 
 
-def load_vecnormalize(path: Path, obs_shape: tuple[int, ...]) -> dict[str, Any]:
-    """mean, var, epsilon and clip_obs of a `VecNormalize.save` file, checked against the observation shape."""
+def load_vecnormalize(path: Path, obs_shape: tuple[int, ...]) -> dict[str, Any] | None:
+    """mean, var, epsilon and clip_obs of a `VecNormalize.save` file, checked against the observation shape (None:
+    it normalised rewards only, norm_obs=False, so the policy saw the environment's own observations)."""
     if not Path(path).is_file():
         raise AgentError(f"--vecnormalize {path}: file not found. Pass the file written by VecNormalize.save().")
     try:
         wrapper = _fields(inert_load(Path(path)))
     except Exception as exc:  # noqa: BLE001 - any malformed pickle
         raise AgentError(f"--vecnormalize {path}: not a readable VecNormalize file ({exc}).") from exc
+    if wrapper.get("norm_obs") is False and "obs_rms" not in wrapper:
+        return None
     stats = _fields(wrapper.get("obs_rms"))
     mean, var = stats.get("mean"), stats.get("var")
     if not isinstance(mean, np.ndarray) or not isinstance(var, np.ndarray):
         raise AgentError(f"--vecnormalize {path}: no observation statistics (obs_rms.mean, obs_rms.var) found; is it a VecNormalize.save() file?")
     if not wrapper.get("norm_obs", True):
-        raise AgentError(f"--vecnormalize {path}: this VecNormalize does not normalise observations (norm_obs=False); leave the option out.")
+        return None
     if mean.shape != tuple(obs_shape):
         raise AgentError(f"--vecnormalize {path}: statistics have shape {mean.shape}, the observations {tuple(obs_shape)}.")
     return {

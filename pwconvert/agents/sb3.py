@@ -89,6 +89,18 @@ def _readable(data: dict[str, Any], key: str) -> dict[str, Any]:
     return value if isinstance(value, dict) else {}
 
 
+def trained_in_vecnormalize(data: dict[str, Any], family: str) -> bool | None:
+    """Whether an agent was trained inside VecNormalize (None: the zip cannot tell).
+
+    PPO and A2C store `_last_original_obs` (the raw twin of the first observation of `learn`) only under
+    VecNormalize. Off-policy algorithms always store it (the previous observation, without VecNormalize), so for
+    them the zip does not tell.
+    """
+    if family != "actor-critic (PPO/A2C)":
+        return None
+    return data.get("_last_original_obs") is not None
+
+
 def _parse_bounds(text: Any, shape: tuple[int, ...], fill: float) -> np.ndarray | None:
     """numpy's repr of a bounds array -> the array; None when numpy abbreviated it with '...'."""
     if not isinstance(text, str) or "..." in text:
@@ -342,6 +354,13 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     if observation is not None:
         check_observation(declared_obs, observation, path, "the environment")
     env_obs = observation or declared_obs
+    if vecnormalize is None and trained_in_vecnormalize(data, family):
+        raise AgentError(
+            f"{path}: this {family} agent was trained inside VecNormalize (its zip keeps the raw observation VecNormalize "
+            "records), so its policy may expect normalised observations and act otherwise on the environment's own. Pass "
+            "the file VecNormalize.save() wrote as --vecnormalize FILE (init, inspect, wrap, evaluate, validate --agent "
+            "and compare take it); if it normalised rewards only (norm_obs=False), the file says so and nothing is applied."
+        )
     stats = load_vecnormalize(vecnormalize, env_obs.shape) if vecnormalize is not None else None
     pre = Preprocess(stats, declared_obs.channels_last_of_me(env_obs.shape), scale_pixels=env_obs.is_image and normalize_images)
     n_quantiles = None

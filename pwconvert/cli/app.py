@@ -270,6 +270,7 @@ def init(
     factory_kwargs: Annotated[str | None, typer.Option(help="The factory's keyword arguments as a JSON object, e.g. '{\"h\": 84, \"w\": 84}'.")] = None,
     agent_output: Annotated[int | None, typer.Option("--output-index", min=0, help="For a forward returning a tuple: the element the action comes from (agent.output).")] = None,
     propose: Annotated[int, typer.Option("--propose", min=0, metavar="K", help="Collect data and propose K pinned candidate states per action, drawn in a candidate sheet (-o's name with .candidates.png, else candidates.png).")] = 0,
+    vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file the agent was trained with (pass it to wrap too).")] = None,
 ) -> None:
     """Write a starter manifest: actions named from the environment, one prototype per action (or +/- per dimension)."""
     from pwconvert.manifest.starter import starter_manifest
@@ -278,13 +279,14 @@ def init(
     base_dir = output.resolve().parent if output is not None else None
     sheet = output.with_suffix(".candidates.png") if output is not None else Path("candidates.png")
     text = _run(lambda: starter_manifest(agent, env, trust_checkpoint, factory=factory, factory_kwargs=kwargs, base_dir=base_dir, output=agent_output,
-                                         propose=propose, sheet=sheet))
+                                         propose=propose, sheet=sheet, vecnormalize=vecnormalize))
     if output is None:
         sys.stdout.write(text)  # verbatim: a console would wrap long lines
         return
     output.write_text(text)
     drawn = f" and the candidate sheet {sheet}" if propose else ""
-    err.print(f"wrote {output}{drawn}; edit the names, then run: pwconvert wrap {agent} {output}", highlight=False)
+    statistics = f" --vecnormalize {vecnormalize}" if vecnormalize is not None else ""
+    err.print(f"wrote {output}{drawn}; edit the names, then run: pwconvert wrap {agent} {output}{statistics}", highlight=False)
 
 
 def _json_object(text: str | None, option: str) -> dict[str, Any] | None:
@@ -353,11 +355,12 @@ def inspect(
     factory: Annotated[str | None, typer.Option(help="For a state dict: 'package.module:function' that builds the module.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling a torch.save'd module.")] = False,
     manifest: Annotated[Path | None, typer.Option(help="Take the agent keys (format, head, latent, output, factory, factory_kwargs, batchnorm) and the env from this manifest.")] = None,
+    vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file the agent was trained with.")] = None,
 ) -> None:
     """Show what pwconvert sees in a checkpoint: format, linear layers, latent candidates, the split, spaces."""
     from pwconvert.agents.inspection import inspect_agent
 
-    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory, latent, manifest, output))
+    info = _run(lambda: inspect_agent(agent, env, head, trust_checkpoint, factory, latent, manifest, output, vecnormalize))
     table = Table(title=f"pwconvert inspect {agent}", show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")

@@ -77,7 +77,7 @@ def _unique(names: list[str]) -> list[str]:
 
 def starter_manifest(
     agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None, factory: str | None = None, factory_kwargs: dict | None = None,
-    base_dir: Path | None = None, output: int | None = None, propose: int = 0, sheet: Path | None = None,
+    base_dir: Path | None = None, output: int | None = None, propose: int = 0, sheet: Path | None = None, vecnormalize: Path | None = None,
 ) -> str:
     """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent.
 
@@ -89,7 +89,7 @@ def starter_manifest(
     env = make_env(env_spec)
     observation, space = spaces_of(env, env_spec)
     spec = AgentSpec(factory=factory, factory_kwargs=factory_kwargs or None, base_dir=base_dir or Path.cwd(), output=output)
-    black_box, suggested = load_or_suggest(agent, spec, observation, trust)
+    black_box, suggested = load_or_suggest(agent, spec, observation, trust, vecnormalize=vecnormalize)
     actions, labels = _names(env, env_id, space.size, int(np.prod(observation.shape)) if len(observation.shape) == 1 else -1)
     env.close()
     entries = []

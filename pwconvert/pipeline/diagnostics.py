@@ -91,7 +91,12 @@ def prototype_clarity(
         rank = float(scores.percentile(scores.margins(own, proto.action, q_values), at)[0]) if len(own) else 0.0
         found[j]["confidence_percentile"] = rank
         picks = int(np.argmax(outputs[j]))
-        if picks != proto.action:
+        if picks != proto.action and not len(own):
+            found[j]["warnings"].append(
+                f"prototype '{proto.spec.name}': the black box never chose action {proto.action + start} in the collected data, so no state shows it "
+                f"choosing that action (here it chooses {picks + start}); people will read this prototype as behaviour the agent does not show"
+            )
+        elif picks != proto.action:
             found[j]["warnings"].append(f"prototype '{proto.spec.name}': the black box itself chooses action {picks + start} there, not the action it stands for; choose a state where it is sure ({{select: confident}})")
         elif rank < scores.UNSURE_SHARE:
             found[j]["warnings"].append(

@@ -93,9 +93,10 @@ def recorded_epsilon(meta: dict[str, Any]) -> float:
 
 
 def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Path | None):
-    from pwconvert.agents import load_black_box
+    from pwconvert.agents import check_vecnormalize, load_black_box
 
     source = bundle.meta["source_agent"]
+    check_vecnormalize(source, vecnormalize, bundle.path)
     spec = AgentSpec.from_source(source)
     return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize, env=EnvSpec.from_json(bundle.meta["env"]))
 

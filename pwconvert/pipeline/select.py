@@ -108,7 +108,11 @@ def select_prototypes(
                 try:
                     row = SELECTORS[state.selector].choose(candidates)
                 except NoCandidate as exc:
-                    raise ManifestError(f"{where}.state: {state.selector} found no state to choose: {exc} ('{manifest.actions[action].name}'). Choose the state with {{index: N}}, {{file: ...}} or {{ideal: [...]}}.") from exc
+                    ideal = [1 if a == action else 0 for a in range(action_space.size)]
+                    raise ManifestError(
+                        f"{where}.state: {state.selector} found no state to choose: {exc} ('{manifest.actions[action].name}'). Choose the state with "
+                        f"{{ideal: {ideal}}} (the state where the black box comes closest to choosing it), {{index: N}} or {{file: ...}}."
+                    ) from exc
         taken.add(row)
         chosen.append(PrototypeChoice(spec, action, data.obs[row].copy(), row))
     return chosen

@@ -276,15 +276,16 @@ def _agent_source(ctx: _Context, agent: Path) -> Outcome:
 
 def _agent_fidelity(ctx: _Context, agent: Path, trust: bool, episodes: int, seed: int, vecnormalize: Path | None, show_progress: bool = False) -> Outcome:
     """Run the bundle on fresh seeds and compare its actions with the black box's on the states it visits."""
-    from pwconvert.agents import load_black_box
+    from pwconvert.agents import check_vecnormalize, load_black_box
     from pwconvert.manifest import AgentSpec, EnvSpec
     from pwconvert.pipeline.collect import labelled, run_episodes
     from pwconvert.pipeline.envs import make_env, spaces_of
 
     meta = ctx.meta
     spec = EnvSpec.from_json(meta["env"])
-    observation, space = spaces_of(make_env(spec), spec)
     source = meta["source_agent"]
+    check_vecnormalize(source, vecnormalize, ctx.path)
+    observation, space = spaces_of(make_env(spec), spec)
     agent_spec = AgentSpec.from_source(source)
     with status("loading the agent", show_progress):
         black_box = load_black_box(agent, agent_spec, observation, trust, vecnormalize, env=spec)
