@@ -79,6 +79,20 @@ def test_truncated_and_overwritten_checkpoints_are_refused(kind: str, formats, s
         _refused(_wrap(broken, manifest, tmp_path / f"out{i}", *trust), tmp_path / f"out{i}", "corrupt checkpoints", broken.name)
 
 
+def test_a_zip_cut_after_an_inner_zip_is_called_damaged(sb3_zoo, tmp_path: Path) -> None:
+    """An SB3 zip cut just after policy.pth (itself a torch zip, stored) ends in that inner archive's end record."""
+    import zipfile
+
+    source = sb3_zoo("ppo").path
+    with zipfile.ZipFile(source) as archive:
+        inner = archive.getinfo("policy.pth")
+        end = inner.header_offset + len(archive.open(inner).read()) + 30 + len(inner.filename) + len(inner.extra) + 64
+    cut = tmp_path / "cut.zip"
+    cut.write_bytes(source.read_bytes()[:end])
+    result = _wrap(cut, quick_manifest(tmp_path / "m.yaml", agent={"format": "sb3", "head": None}), tmp_path / "out")
+    assert result.exit_code == 2 and "a damaged zip archive" in result.output and "torch checkpoint" not in result.output, result.output
+
+
 class _Wide(nn.Module):
     """4 observations in, 3 outputs: fits CartPole's observations but not its 2 actions."""
 

@@ -164,6 +164,8 @@ def test_vecnormalize_statistics_join_the_graph(tmp_path: Path) -> None:
     np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-4)
     with pytest.raises(AgentError, match="trained inside VecNormalize.*--vecnormalize FILE"):  # without them it acts otherwise
         load_black_box(tmp_path / "ppo.zip", AgentSpec(), observation)
+    with pytest.raises(AgentError, match="VecNormalize statistics.*not an agent.*--vecnormalize FILE"):  # the two files swapped
+        load_black_box(tmp_path / "vecnormalize.pkl", AgentSpec(), observation)
 
     marker = tmp_path / "pwned"
     (tmp_path / "evil.pkl").write_bytes(evil_pickle(marker))

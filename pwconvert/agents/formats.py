@@ -47,8 +47,15 @@ class Probe:
             try:
                 with zipfile.ZipFile(path) as archive:
                     names = archive.namelist()
+                    start = min((info.header_offset for info in archive.infolist()), default=0)
             except zipfile.BadZipFile as exc:
                 raise AgentError(f"{path}: a damaged zip archive ({exc}). Re-save the checkpoint.") from exc
+            if start > 0:  # the end record found is an inner archive's: the outer one was cut short
+                raise AgentError(
+                    f"{path}: a damaged zip archive: the only archive whose end can be found starts at byte {start}, inside the "
+                    "file, as when a zip that holds another zip (an SB3 zip's policy.pth, a TorchScript archive) is cut short. "
+                    "Copy or save the checkpoint again."
+                )
         return cls(path, names, path.read_bytes()[:64])
 
     def has(self, predicate: Callable[[str], bool]) -> bool:

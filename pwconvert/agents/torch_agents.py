@@ -50,6 +50,17 @@ def load_weights(source: Path | bytes, where: str) -> Any:
         raise AgentError(f"{where}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from exc
 
 
+def _pickled_class_module(path: Path) -> str:
+    """The module of the class a plain pickle holds, read without running it ('' when unreadable or not an object)."""
+    from pwconvert.agents.safe_pickle import Inert, inert_load
+
+    try:
+        obj = inert_load(path)
+    except Exception:  # noqa: BLE001 - not a plain pickle (a legacy torch.save archive, a damaged file)
+        return ""
+    return str(getattr(obj, "pickled_module", "")) if isinstance(obj, Inert) else ""
+
+
 def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: dict[str, Any] | None = None) -> torch.nn.Module:
     """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`).
 
@@ -58,6 +69,11 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: 
     try:
         obj = load_weights(path, str(path))
     except pickle.UnpicklingError as exc:
+        if _pickled_class_module(path).startswith("stable_baselines3.common.vec_env"):
+            raise AgentError(
+                f"{path}: this is stable-baselines3 VecNormalize statistics (VecNormalize.save), not an agent. Give the "
+                "agent's zip (model.save) as AGENT and this file as --vecnormalize FILE."
+            ) from exc
         if not trust:
             raise AgentError(
                 f"{path}: this is a pickled torch module, and loading it runs arbitrary Python code from the file. "
