@@ -284,6 +284,10 @@ FIGURES: list[Figure] = [
     F("TorchScript CNN on the raw 96x96 RGB frame ({:.1f} MB)", Size("examples/carracing/agent.pt", "MB")),
     F("the CNN alone is the black box (saved only if it scores at least {:.0%} of the driver's reward)",
       Code("examples/carracing/train_agent.py", r"np\.mean\(cnn_rewards\) < ([0-9.]+) \* np\.mean\(driver_rewards\)")),
+    F("| held-out MSE {:.1e}, {:.1e} on the states the bundle visits, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds); {:.1f} min "
+      "([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)) |",
+      J(EXAMPLES, "carracing/fidelity/test"), J(EXAMPLES, "carracing/evaluation/on_policy/value"), J(EXAMPLES, "carracing/evaluation/pwnet/mean"),
+      J(EXAMPLES, "carracing/evaluation/black_box/mean"), J(EXAMPLES, "carracing/evaluation/episodes"), Minutes(J(EXAMPLES, "carracing/wall_seconds"))),
     F("TorchScript CNN on 4 stacked 84x84 grey frames ({:.1f} MB;", Size("examples/breakout/agent.pt", "MB")),
     F("the CNN alone is the black box (saved only if it scores at least {} times random play)",
       Code("examples/breakout/train_agent.py", r"np\.mean\(cnn_scores\) < ([0-9]+) \* max")),
@@ -291,8 +295,9 @@ FIGURES: list[Figure] = [
       "visits; {:.1f} min ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)) |",
       J(EXAMPLES, "breakout/fidelity/test"), J(EXAMPLES, "breakout/evaluation/pwnet/mean"), J(EXAMPLES, "breakout/evaluation/black_box/mean"),
       J(EXAMPLES, "breakout/evaluation/episodes"), J(EXAMPLES, "breakout/evaluation/on_policy/value"), Minutes(J(EXAMPLES, "breakout/wall_seconds"))),
-    F("Peak memory of the wrap ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)): {:.0f} MB for Breakout ({} games)",
-      J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
+    F("Peak memory of the wrap ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)): {:.0f} MB for Breakout ({} games), {:.0f} MB for CarRacing, whose {} episodes",
+      J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)"),
+      J(EXAMPLES, "carracing/peak_rss_mb_process"), Code("examples/carracing/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
     # Value-based and unseen agents (bench_fidelity.py, bench_unseen.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
       "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({}, measured "

@@ -132,10 +132,11 @@ def check_vecnormalize(source: dict[str, Any], vecnormalize: str | Path | None, 
         )
     if not recorded and vecnormalize is not None:
         raise AgentError(f"{bundle} was wrapped without VecNormalize statistics; leave --vecnormalize out, or wrap again with them.")
-    if recorded and Path(vecnormalize).is_file() and sha256_file(Path(vecnormalize)) != recorded:
+    given = sha256_file(Path(vecnormalize)) if recorded and Path(vecnormalize).is_file() else recorded
+    if given != recorded:
         raise AgentError(
-            f"--vecnormalize {vecnormalize}: not the statistics {bundle} was wrapped with (its sha256 is {sha256_file(Path(vecnormalize))[:12]}..., "
-            f"the bundle records {recorded[:12]}...). Pass the file used at wrap time."
+            f"--vecnormalize {vecnormalize}: not the statistics {bundle} was wrapped with (its sha256 is {given[:12]}..., the bundle "
+            f"records {recorded[:12]}...). Pass the file used at wrap time."
         )
 
 

@@ -69,14 +69,12 @@ def load_vecnormalize(path: Path, obs_shape: tuple[int, ...]) -> dict[str, Any] 
         wrapper = _fields(inert_load(Path(path)))
     except Exception as exc:  # noqa: BLE001 - any malformed pickle
         raise AgentError(f"--vecnormalize {path}: not a readable VecNormalize file ({exc}).") from exc
-    if wrapper.get("norm_obs") is False and "obs_rms" not in wrapper:
+    if not wrapper.get("norm_obs", True):
         return None
     stats = _fields(wrapper.get("obs_rms"))
     mean, var = stats.get("mean"), stats.get("var")
     if not isinstance(mean, np.ndarray) or not isinstance(var, np.ndarray):
         raise AgentError(f"--vecnormalize {path}: no observation statistics (obs_rms.mean, obs_rms.var) found; is it a VecNormalize.save() file?")
-    if not wrapper.get("norm_obs", True):
-        return None
     if mean.shape != tuple(obs_shape):
         raise AgentError(f"--vecnormalize {path}: statistics have shape {mean.shape}, the observations {tuple(obs_shape)}.")
     return {
