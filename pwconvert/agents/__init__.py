@@ -132,12 +132,13 @@ def check_vecnormalize(source: dict[str, Any], vecnormalize: str | Path | None, 
         )
     if not recorded and vecnormalize is not None:
         raise AgentError(f"{bundle} was wrapped without VecNormalize statistics; leave --vecnormalize out, or wrap again with them.")
-    given = sha256_file(Path(vecnormalize)) if recorded and Path(vecnormalize).is_file() else recorded
-    if given != recorded:
-        raise AgentError(
-            f"--vecnormalize {vecnormalize}: not the statistics {bundle} was wrapped with (its sha256 is {given[:12]}..., the bundle "
-            f"records {recorded[:12]}...). Pass the file used at wrap time."
-        )
+    if recorded and Path(vecnormalize).is_file():  # a missing file is load_vecnormalize's to report
+        given = sha256_file(Path(vecnormalize))
+        if given != recorded:
+            raise AgentError(
+                f"--vecnormalize {vecnormalize}: not the statistics {bundle} was wrapped with (its sha256 is {given[:12]}..., the bundle "
+                f"records {recorded[:12]}...). Pass the file used at wrap time."
+            )
 
 
 def preprocessing_plan(env: EnvSpec, observation: ObservationSpace) -> Plan | None:
