@@ -3,14 +3,17 @@ two wraps of the same inputs give byte-identical bundles; the runtime refuses ob
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,6 +22,7 @@ from conftest import EXAMPLE_AGENT, quick_manifest
 from typer.testing import CliRunner
 
 from pwconvert.cli.app import app
+from pwconvert.pipeline import collect, package
 from pwconvert.pipeline.collect import STORE_PREFIX
 from pwconvert.pipeline.validate import validate_bundle
 from pwconvert.runtime import Bundle
@@ -222,3 +226,46 @@ def test_an_interrupt_a_finalizer_swallowed_is_raised_again() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.stdout.strip() == "raised again" and "Exception ignored" not in done.stderr, done.stdout + done.stderr
+
+
+def _interrupted_right_after_mkdtemp(module, sig: signal.Signals, monkeypatch) -> None:
+    """`module`'s mkdtemp sends `sig` to this process as soon as the folder exists, whose handler raises
+    KeyboardInterrupt (as the console script's does): the worst moment for the folder to be left behind."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    made = tempfile.mkdtemp
+
+    def mkdtemp(*args, **kwargs):
+        folder = made(*args, **kwargs)
+        signal.raise_signal(sig)
+        return folder
+
+    monkeypatch.setattr(module.tempfile, "mkdtemp", mkdtemp)
+    signal.signal(sig, interrupt)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGALRM], ids=["SIGINT", "SIGTERM", "SIGALRM"])
+def test_an_interrupt_just_after_a_temporary_folder_is_made_leaves_nothing(sig: signal.Signals, tmp_path: Path, monkeypatch) -> None:
+    """The observation store and the bundle's staging directory: SIGALRM is the console script's retry of an
+    interrupt that landed inside an import."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    previous = signal.getsignal(sig)
+    try:
+        _interrupted_right_after_mkdtemp(collect, sig, monkeypatch)
+        store = collect.ObsStore()
+        with pytest.raises(KeyboardInterrupt):
+            store.append(np.zeros((2, collect.ON_DISK_ELEMENTS), np.uint8))
+        del store
+        gc.collect()
+        assert list((tmp_path / "tmp").iterdir()) == []
+
+        out = tmp_path / "out"
+        _interrupted_right_after_mkdtemp(package, sig, monkeypatch)
+        with pytest.raises(KeyboardInterrupt):
+            package.write_bundle(out, SimpleNamespace(name="demo"))
+        assert list(out.iterdir()) == []
+    finally:
+        signal.signal(sig, previous)

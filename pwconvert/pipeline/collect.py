@@ -19,14 +19,11 @@ policy's own (greedy) action is what `Trajectories.actions` keeps, the label; wh
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
-import signal
 import tempfile
-import threading
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +32,7 @@ import numpy as np
 
 from pwconvert.manifest import EnvSpec
 from pwconvert.pipeline.envpool import PIXELS, SlotFailure, env_pool
-from pwconvert.pipeline.leftovers import remove_leftovers
+from pwconvert.pipeline.leftovers import interrupts_held, remove_leftovers
 from pwconvert.progress import Progress
 from pwconvert.spaces import ActionSpace
 
@@ -92,21 +89,6 @@ STORE_PREFIX = "pwconvert-obs-"
 """Temporary observation stores are named STORE_PREFIX + pid + random, so a killed wrap's store can be found."""
 
 
-@contextlib.contextmanager
-def _interrupts_held() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM (delivered when the block ends) so that an interrupt cannot fall between creating a
-    temporary folder and registering what removes it (a wrap interrupted mid-collection then leaves nothing)."""
-    held = {signal.SIGINT, signal.SIGTERM}
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 class ObsStore:
     """Collects observation batches in memory, or appends large ones to a file, and returns them sorted."""
 
@@ -121,7 +103,7 @@ class ObsStore:
             self.sample = batch[0]
             if batch[0].size >= ON_DISK_ELEMENTS:
                 remove_leftovers(Path(tempfile.gettempdir()), STORE_PREFIX)  # stores of killed wraps
-                with _interrupts_held():  # the folder never exists without the finalizer that removes it
+                with interrupts_held():  # the folder never exists without the finalizer that removes it
                     self.folder = Path(tempfile.mkdtemp(prefix=f"{STORE_PREFIX}{os.getpid()}."))
                     self.file = open(self.folder / "obs.bin", "wb")
                     self._cleanup = weakref.finalize(self, _close_and_remove, self.file, self.folder)
@@ -135,7 +117,7 @@ class ObsStore:
         if self.file is None:
             return np.concatenate(self.batches)[order]
         self.file.close()
-        with _interrupts_held():  # the Rows' own finalizer takes over the folder
+        with interrupts_held():  # the Rows' own finalizer takes over the folder
             rows = Rows(self.folder / "obs.bin", self.sample.dtype, (self.count, *self.sample.shape), order, self.folder)
             self._cleanup.detach()
         return rows

@@ -6,8 +6,12 @@ observation store stay behind; the next wrap finds them by the dead process id i
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -31,3 +35,26 @@ def alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Hold the signals that raise KeyboardInterrupt in a wrap (delivered when the block ends), so that an interrupt
+    cannot fall between creating a temporary folder and registering what removes it.
+
+    SIGALRM is among them: the console script re-raises an interrupt that landed inside an import 20 ms later by
+    SIGALRM (pwconvert.cli.console), and that retry can fall due inside the block.
+    """
+    held = {signal.SIGINT, signal.SIGTERM, *([signal.SIGALRM] if hasattr(signal, "SIGALRM") else [])}
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    try:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except BaseException:  # an interrupt that came just before is raised by the call itself, after masking
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+        raise
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

@@ -24,7 +24,7 @@ from PIL import Image
 from safetensors.numpy import save_file
 
 from pwconvert.errors import BundleError
-from pwconvert.pipeline.leftovers import remove_leftovers
+from pwconvert.pipeline.leftovers import interrupts_held, remove_leftovers
 from pwconvert.runtime.integrity import BUNDLE_JSON, MODEL, MODEL_CARD, REPORT, RESULTS, SHEET, TEST_VECTORS, WEIGHTS, file_hashes, integrity, meta_text
 from pwconvert.schema_validation import schema_errors
 
@@ -78,8 +78,10 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
     out_dir.mkdir(parents=True, exist_ok=True)
     final = check_output(out_dir, contents.name, force)
     remove_stale_staging(out_dir, contents.name)
-    staging = Path(tempfile.mkdtemp(prefix=f".{contents.name}.pwnet.{os.getpid()}.", dir=out_dir))
+    staging = None
     try:
+        with interrupts_held():  # an interrupt is raised after `staging` is set, so the handler below removes it
+            staging = Path(tempfile.mkdtemp(prefix=f".{contents.name}.pwnet.{os.getpid()}.", dir=out_dir))
         onnx.save_model(contents.model, str(staging / MODEL), save_as_external_data=False)
         # one metadata entry: safetensors keeps metadata in a hash map whose order changes from call to call, and two
         # wraps of the same inputs must give the same bytes
@@ -108,7 +110,8 @@ def write_bundle(out_dir: Path, contents: BundleContents, check: Callable[[Path]
             check(staging)
         _swap_into_place(staging, final)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
         raise
     return final
 
