@@ -14,6 +14,7 @@ import yaml
 from conftest import ROOT
 
 from pwconvert.manifest import load_manifest
+from pwconvert.pipeline.fidelity import clustered_se
 from pwconvert.pipeline.train import Splits
 from pwconvert.pipeline.wrap import wrap
 
@@ -63,13 +64,13 @@ class _Visited:
         return None
 
 
-def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int):
-    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r]."""
+def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0):
+    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se."""
     import pwconvert.pipeline.dagger as dagger_module
 
     scores = iter(agreement)
     monkeypatch.setattr(dagger_module, "run_episodes", lambda *a, **k: _Visited())
-    monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(scores), "states": 4})
+    monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(scores), "states": 4, "se": se})
     monkeypatch.setattr(dagger_module, "wrapper_policy", lambda *a, **k: None)
     trained = iter(range(1, 100))
     monkeypatch.setattr(dagger_module, "train_pwnet", lambda *a, **k: SimpleNamespace(model=None, seconds=0.0, name=next(trained)))
@@ -92,3 +93,23 @@ def test_patience_one_stops_at_the_first_dip(monkeypatch: pytest.MonkeyPatch) ->
     result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.6, 0.8], patience=1)
     assert [r["round"] for r in result.rounds] == [0, 1, 2]
     assert result.kept == 1 and result.trained.name == 1
+
+
+def test_a_gain_within_the_noise_does_not_keep_dagger_going(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 99.93% -> 99.94% -> 99.91% -> 99.99%, each +- 0.02 points: round 1 is measured best but is no real gain
+    result = _scripted_dagger(monkeypatch, [0.9993, 0.9994, 0.9991, 0.9999], patience=2, se=0.0002)
+    assert [r["round"] for r in result.rounds] == [0, 1, 2]
+    assert result.kept == 1 and result.trained.name == 1  # the wrapper measured best is still the one kept
+    result = _scripted_dagger(monkeypatch, [0.9993, 0.9994, 0.9991, 0.9999], patience=2, se=0.0)
+    assert [r["round"] for r in result.rounds] == [0, 1, 2, 3]  # measured exactly, 99.94% was a gain
+
+
+def test_the_standard_error_treats_an_episode_as_one_unit() -> None:
+    episode = np.repeat(np.arange(4), 100)
+    spread, clustered = np.ones(400), np.ones(400)
+    spread[[0, 100, 200, 300]] = 0  # one disagreement per episode: every episode agrees alike
+    clustered[:4] = 0  # all four in episode 0
+    assert clustered_se(spread, episode) == pytest.approx(0.0, abs=1e-12)
+    binomial = np.sqrt(0.99 * 0.01 / 400)
+    assert clustered_se(clustered, episode) > 1.5 * binomial  # the episode's states are not 100 independent draws
+    assert clustered_se(clustered, np.zeros(400)) == 0.0  # one episode: no estimate

@@ -4,8 +4,10 @@ Imitation on the black box's own states leaves the wrapper unsure on the states 
 those errors compound once it drives (most of all for value-based agents, whose action values are often near-tied).
 Each round the current wrapper plays fresh episodes, its on-policy agreement is measured on them before they are
 trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds stop
-once agreement has not improved for `training.dagger_patience` rounds in a row (a round's few episodes make its
-measurement noisy, so one dip is not the end), and the most faithful wrapper measured is kept. The held-out
+once agreement has not improved for `training.dagger_patience` rounds in a row, and the most faithful wrapper
+measured is kept. A round's few episodes make its measurement noisy: one dip is not the end, and a gain counts only
+when it is larger than the noise (fidelity.improved), so a wrapper already as faithful as can be measured does not
+keep retraining on chance gains. The held-out
 black-box episodes are never trained on, so the held-out figures and the export check stay honest.
 """
 
@@ -21,7 +23,7 @@ from pwconvert.agents import BlackBox
 from pwconvert.manifest import Manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Policy, run_episodes
-from pwconvert.pipeline.fidelity import better, on_policy
+from pwconvert.pipeline.fidelity import better, improved, on_policy
 from pwconvert.pipeline.model import ExportedPolicy, PWNet
 from pwconvert.pipeline.train import Splits, TrainResult, train_pwnet
 from pwconvert.progress import Progress
@@ -79,7 +81,7 @@ def dagger(
         return DaggerResult(first)
     per_round = episodes_per_round(manifest)
     rng = np.random.default_rng(config.seed)
-    current, best, best_score, misses = first, first, None, 0
+    current, best, best_score, best_se, misses = first, first, None, 0.0, 0
     result = DaggerResult(first)
     train_rows, val_rows = [splits.train], [splits.val]
     with Progress("DAgger", total=(config.dagger + 1) * per_round, enabled=show_progress) as bar:
@@ -88,13 +90,13 @@ def dagger(
             visited = run_episodes(manifest.env, wrapper_policy(current.model, black_box, actions), seed=seed, episodes=per_round,
                                    num_envs=manifest.data.num_envs, progress=bar, keep_obs=False, epsilon=manifest.data.epsilon,
                                    processes=manifest.data.processes)
-            score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values)
+            score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values,
+                              visited.episode)
             stats = visited.return_stats()
             result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})
+            misses = 0 if improved(score["metric"], score["value"], score["se"], best_score, best_se) else misses + 1
             if better(score["metric"], score["value"], best_score):
-                best, best_score, result.kept, misses = current, score["value"], round_, 0
-            else:
-                misses += 1
+                best, best_score, best_se, result.kept = current, score["value"], score["se"], round_
             if misses >= config.dagger_patience or round_ == config.dagger or (score["metric"] == "accuracy" and best_score == 1.0):
                 break
             new = len(latents) + np.arange(len(visited))

@@ -29,13 +29,29 @@ def near_tie_agreement(values: np.ndarray, chosen: np.ndarray, start: int = 0) -
     return float(np.mean(taken >= best - NEAR_TIE * np.abs(best)))
 
 
-def on_policy(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, outputs: np.ndarray | None, q_values: bool) -> dict[str, Any]:
-    """The wrapper's actions against the black box's on the same (wrapper-visited) states."""
+def on_policy(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, outputs: np.ndarray | None, q_values: bool,
+              episode: np.ndarray | None = None) -> dict[str, Any]:
+    """The wrapper's actions against the black box's on the same (wrapper-visited) states; with each state's
+    `episode`, also the figure's standard error ("se")."""
     result: dict[str, Any] = {"metric": "accuracy" if space.discrete else "mse", "value": space.fidelity(chosen, reference), "states": int(len(chosen))}
+    if episode is not None:
+        terms = (chosen == reference).astype(np.float64) if space.discrete else np.mean((chosen - reference) ** 2, axis=-1)
+        result["se"] = clustered_se(terms.reshape(len(chosen)), episode)
     if q_values and space.discrete and outputs is not None:
         result["near_tie"] = near_tie_agreement(outputs, chosen, space.start)
         result["near_tie_margin"] = NEAR_TIE
     return result
+
+
+def clustered_se(terms: np.ndarray, episode: np.ndarray) -> float:
+    """Standard error of the mean of per-state `terms`, with episodes as the independent units (a state's neighbours
+    in its episode are not independent of it); 0 with fewer than two episodes."""
+    ids, cluster = np.unique(episode, return_inverse=True)
+    if len(ids) < 2:
+        return 0.0
+    mean = float(np.mean(terms))
+    residuals = np.bincount(cluster, weights=terms - mean, minlength=len(ids))
+    return float(np.sqrt(len(ids) / (len(ids) - 1) * np.sum(residuals ** 2)) / len(terms))
 
 
 def better(metric: str, score: float, best: float | None) -> bool:
@@ -43,3 +59,15 @@ def better(metric: str, score: float, best: float | None) -> bool:
     if best is None:
         return True
     return score > best if metric == "accuracy" else score < best
+
+
+SIGNIFICANT = 2.0
+"""A DAgger round improves on the best so far only by more than this many standard errors of the difference."""
+
+
+def improved(metric: str, score: float, se: float, best: float | None, best_se: float) -> bool:
+    """Whether `score` beats `best` by more than measurement noise (SIGNIFICANT standard errors of the difference)."""
+    if best is None:
+        return True
+    gain = score - best if metric == "accuracy" else best - score
+    return gain > SIGNIFICANT * float(np.hypot(se, best_se))
