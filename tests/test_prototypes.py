@@ -179,3 +179,23 @@ def test_image_observations_are_shown_frame_by_frame(shape: tuple[int, ...], fra
     view = observation_view(np.random.default_rng(0).random(shape), "state")
     scale = view.height // height
     assert view.height == scale * height and view.width == scale * (frames * width + 4 * (frames - 1))
+
+
+def test_the_typical_distance_of_large_frames_is_measured_a_few_pairs_at_a_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    import tracemalloc
+
+    from pwconvert.pipeline import scores
+
+    frames = np.random.default_rng(0).integers(0, 256, (20, 50_000), dtype=np.uint8)  # 1000 pairs as float64: 800 MB
+    monkeypatch.setattr(scores, "CHUNK_ELEMENTS", 4 * 50_000)
+    tracemalloc.start()
+    try:
+        measured = scores.typical_distance(frames, np.arange(20), seed=3)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20e6, peak
+    rng = np.random.default_rng(3)
+    a, b = rng.choice(20, scores.PAIRS), rng.choice(20, scores.PAIRS)
+    one_by_one = [np.linalg.norm(frames[i].astype(np.float64) - frames[j].astype(np.float64)) for i, j in zip(a, b) if i != j]
+    assert measured == pytest.approx(float(np.median(one_by_one)), rel=1e-12)

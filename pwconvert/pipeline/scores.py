@@ -26,6 +26,8 @@ REFERENCE_STATES = 2000
 """At most this many of the action's states (a seeded draw) are the neighbours typicality is measured against."""
 PAIRS = 1000
 """Random state pairs the typical observation distance is the median of."""
+CHUNK_ELEMENTS = 1 << 22
+"""Observation elements per side that typical_distance holds as float64 at once (32 MB)."""
 
 
 def margins(outputs: np.ndarray, action: int, q_values: bool) -> np.ndarray:
@@ -88,7 +90,11 @@ def typical_distance(values: np.ndarray, rows: np.ndarray, seed: int = 0) -> flo
     keep = a != b
     if not keep.any():
         return 0.0
-    return float(np.median(np.linalg.norm(flat(values[a[keep]]) - flat(values[b[keep]]), axis=1)))
+    a, b = a[keep], b[keep]
+    # a few pairs at a time: all of them as float64 would be gigabytes for stacks of raw Atari frames
+    per_chunk = max(1, CHUNK_ELEMENTS // max(1, int(np.prod(values.shape[1:], dtype=np.int64))))
+    distances = [np.linalg.norm(flat(values[a[i:i + per_chunk]]) - flat(values[b[i:i + per_chunk]]), axis=1) for i in range(0, len(a), per_chunk)]
+    return float(np.median(np.concatenate(distances)))
 
 
 def step_gaps(data: Trajectories, rows: np.ndarray, others: np.ndarray) -> np.ndarray:
