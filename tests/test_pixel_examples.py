@@ -2,7 +2,7 @@
 
 The full wraps take minutes (CarRacing renders ~150 frames/s); their reward and fidelity are measured by the
 commands in README.md and recorded in the closing notes. Here each manifest runs as committed except for the
-amount of data, the epochs, DAgger's rounds (one) and the evaluation episodes, which proves the real agent,
+amount of data, the epochs, DAgger's rounds (one, of one episode) and the evaluation episodes, which proves the real agent,
 environment, wrappers and prototypes go through the whole pipeline, and that the bundle runs on raw observations
 with onnxruntime alone.
 """
@@ -33,7 +33,8 @@ def shortened(name: str, folder: Path, steps: int) -> Path:
     manifest = yaml.safe_load((EXAMPLES / name / "manifest.yaml").read_text())
     manifest["data"] = {"steps": steps, "seed": 0, "num_envs": 4}
     manifest["training"]["epochs"] = 2
-    manifest["training"]["dagger"] = 1  # each round drives the env; one shows the rounds work on pixels
+    manifest["training"]["dagger"] = 1  # each round drives the env; one round of one episode shows they work on pixels
+    manifest["training"]["dagger_episodes"] = 1
     manifest["evaluation"] = {"episodes": 0}
     path = folder / "manifest.yaml"
     path.write_text(yaml.safe_dump(manifest))
