@@ -221,7 +221,7 @@ class TrainingConfig:
     on everything; rounds stop early once on-policy agreement stops improving (see `dagger_patience`; 0: off)."""
     dagger_patience: int = 2
     """DAgger stops after this many rounds in a row that did not measure better than the best wrapper so far by more
-    than two standard errors: one round's agreement, from a few episodes, can dip while the next round's improves."""
+    than one standard error: one round's agreement, from a few episodes, can dip while the next round's improves."""
     dagger_episodes: int | None = None
     """Episodes the wrapper drives per DAgger round (None: as many as the data's episodes, at least 4; 10 with steps)."""
 

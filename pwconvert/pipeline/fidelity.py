@@ -61,8 +61,9 @@ def better(metric: str, score: float, best: float | None) -> bool:
     return score > best if metric == "accuracy" else score < best
 
 
-SIGNIFICANT = 2.0
-"""A DAgger round improves on the best so far only by more than this many standard errors of the difference."""
+SIGNIFICANT = 1.0
+"""A DAgger round improves on the best so far only by more than this many standard errors of the difference: an
+agent still learning from the rounds (a DQN) gains one to two per round, a wrapper at its ceiling a fraction of one."""
 
 
 def improved(metric: str, score: float, se: float, best: float | None, best_se: float) -> bool:
