@@ -93,9 +93,13 @@ class ActionSpace:
 
     def fidelity(self, actions: np.ndarray, reference: np.ndarray) -> float:
         """How closely `actions` follow `reference` (the black box's): accuracy if discrete, else MSE."""
+        return float(np.mean(self.fidelity_terms(actions, reference)))
+
+    def fidelity_terms(self, actions: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Each state's term of `fidelity` (N,): 1.0 where the actions agree (discrete), else the squared error."""
         if self.discrete:
-            return float(np.mean(actions == reference))
-        return float(np.mean((actions - reference) ** 2))
+            return (actions == reference).astype(np.float64)
+        return np.mean((actions - reference) ** 2, axis=-1)
 
     def contains(self, actions: np.ndarray) -> np.ndarray:
         """Per-row: is this action one that `env.step` accepts?"""

@@ -33,10 +33,10 @@ def on_policy(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, out
               episode: np.ndarray | None = None) -> dict[str, Any]:
     """The wrapper's actions against the black box's on the same (wrapper-visited) states; with each state's
     `episode`, also the figure's standard error ("se")."""
-    result: dict[str, Any] = {"metric": "accuracy" if space.discrete else "mse", "value": space.fidelity(chosen, reference), "states": int(len(chosen))}
+    terms = space.fidelity_terms(chosen, reference)
+    result: dict[str, Any] = {"metric": "accuracy" if space.discrete else "mse", "value": float(np.mean(terms)), "states": int(len(chosen))}
     if episode is not None:
-        terms = (chosen == reference).astype(np.float64) if space.discrete else np.mean((chosen - reference) ** 2, axis=-1)
-        result["se"] = clustered_se(terms.reshape(len(chosen)), episode)
+        result["se"] = clustered_se(terms, episode)
     if q_values and space.discrete and outputs is not None:
         result["near_tie"] = near_tie_agreement(outputs, chosen, space.start)
         result["near_tie_margin"] = NEAR_TIE
