@@ -7,8 +7,9 @@ thread), its DAgger rounds, and a re-implementation of the authors' loop (one he
 prototypes re-encoded every batch, batch 32, 100 epochs, an evaluation pass after every epoch keeping the best).
 Each wrapper then drives 30 fresh episodes (the evaluation seeds wrap uses) with the black box labelling every
 state it visits: on-policy agreement, the near-tie agreement for value-based agents, and reward beside the black
-box's on the same seeds. For value-based agents both trainers' first fits are repeated at more training seeds
-(held-out accuracy varies by seed there). Then training time with 1 and 2 torch threads, idle and beside a busy
+box's on the same seeds. For value-based agents, whose default fit learns their action values, the same fit on the
+actions alone (`value_temperature: 0`, the paper's loss) is measured too, and every first fit is repeated at more
+training seeds (held-out accuracy varies by seed there). Then training time with 1 and 2 torch threads, idle and beside a busy
 process.
 """
 
@@ -21,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -86,10 +88,13 @@ def _case(data) -> dict:
     config, splits = data.manifest.training, data.splits
     seed = data.manifest.evaluation.seed
     first = _train(data, config)
-    rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, splits, data.manifest, data.black_box, data.actions)
+    rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, splits, data.manifest, data.black_box, data.actions,
+                    agent_values=data.agent_values)
     ref_model, ref_seconds = _authors_loop(data, config.seed)
     held_out = _held_out(ref_model, data)
-    seeds = _seeds(data, first, held_out, ref_seconds) if data.black_box.q_values else None
+    values = data.agent_values is not None
+    actions_alone = _train(data, replace(config, value_temperature=0.0)) if values else None
+    seeds = _seeds(data, first, actions_alone, held_out, ref_seconds) if values else None
     black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
     return {
         "states": int(len(data.latents)), "train": int(len(splits.train)), "test": int(len(splits.test)),
@@ -98,6 +103,12 @@ def _case(data) -> dict:
             "seconds": first.seconds, "epochs": len(first.history), "steps": first.steps, "stopped": first.stopped, "held_out": first.fidelity["test"],
             "on_policy": _drive(wrapper_policy(first.model, data.black_box, data.actions), data, seed),
         },
+        **({"pwconvert_actions_alone": {
+            "seconds": actions_alone.seconds, "epochs": len(actions_alone.history), "steps": actions_alone.steps, "stopped": actions_alone.stopped,
+            "held_out": actions_alone.fidelity["test"],
+            "on_policy": _drive(wrapper_policy(actions_alone.model, data.black_box, data.actions), data, seed),
+        }} if values else {}),
+        "pwconvert_first_fit_temperature": first.temperature,
         "pwconvert_dagger": {
             "kept_round": rounds.kept, "rounds": rounds.rounds, "retrain_seconds": sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
             "held_out": rounds.trained.fidelity["test"],
@@ -126,20 +137,22 @@ def _held_out(model, data) -> float:
     return accuracy(model, data.latents[data.splits.test], data.targets[data.splits.test])
 
 
-def _seeds(data, first, ref_held_out: float, ref_seconds: float) -> dict:
-    """Held-out accuracy and training time of both trainers at VALUE_SEEDS training seeds (the first as above)."""
-    from dataclasses import replace
-
+def _seeds(data, first, actions_alone, ref_held_out: float, ref_seconds: float) -> dict:
+    """Held-out accuracy and training time of the trainers at VALUE_SEEDS training seeds (the first as above):
+    pwconvert's default fit, the same fit on the actions alone (the paper's loss), and the authors' loop."""
     config = data.manifest.training
     rows = {"seeds": [config.seed + k for k in range(VALUE_SEEDS)],
             "pwconvert_first_fit": [{"held_out": first.fidelity["test"], "seconds": first.seconds}],
+            "pwconvert_actions_alone": [{"held_out": actions_alone.fidelity["test"], "seconds": actions_alone.seconds}],
             "authors_loop": [{"held_out": ref_held_out, "seconds": ref_seconds}]}
     for seed in rows["seeds"][1:]:
         fit = _train(data, replace(config, seed=seed))
         rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
+        fit = _train(data, replace(config, seed=seed, value_temperature=0.0))
+        rows["pwconvert_actions_alone"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
         model, seconds = _authors_loop(data, seed)
         rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
-    for trainer in ("pwconvert_first_fit", "authors_loop"):
+    for trainer in ("pwconvert_first_fit", "pwconvert_actions_alone", "authors_loop"):
         scores = [r["held_out"] for r in rows[trainer]]
         rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5,
                                    "min": min(scores), "max": max(scores),
@@ -150,13 +163,11 @@ def _seeds(data, first, ref_held_out: float, ref_seconds: float) -> dict:
 def _train(data, config):
     from pwconvert.pipeline.train import train_pwnet
 
-    return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions)
+    return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions, agent_values=data.agent_values)
 
 
 def _threads(data) -> dict:
     """Seconds of the default fit with 1 and 2 torch threads, idle and beside one busy process (median of repeats)."""
-    from dataclasses import replace
-
     result = {"load_average_before": os.getloadavg()[0]}
     for load in ("idle", "one busy process"):
         busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
@@ -222,7 +233,10 @@ def report(r: dict) -> str:
         bb = _reward(c["black_box_reward"])
         rows = [
             ("authors' loop (batch 32, 100 epochs)", c["authors_loop"]["seconds"], c["authors_loop"]),
-            (f"pwconvert default fit ({c['pwconvert_first_fit']['epochs']} epochs, {c['pwconvert_first_fit']['stopped']})", c["pwconvert_first_fit"]["seconds"], c["pwconvert_first_fit"]),
+            (f"pwconvert default fit ({c['pwconvert_first_fit']['epochs']} epochs, {c['pwconvert_first_fit']['stopped']}"
+             + (", learning the values)" if c.get("pwconvert_first_fit_temperature") else ")"), c["pwconvert_first_fit"]["seconds"], c["pwconvert_first_fit"]),
+            *([(f"pwconvert fit on the actions alone (value_temperature 0; {c['pwconvert_actions_alone']['epochs']} epochs)",
+                c["pwconvert_actions_alone"]["seconds"], c["pwconvert_actions_alone"])] if "pwconvert_actions_alone" in c else []),
             (f"pwconvert + DAgger (kept round {c['pwconvert_dagger']['kept_round']})", c["pwconvert_first_fit"]["seconds"] + c["pwconvert_dagger"]["retrain_seconds"], c["pwconvert_dagger"]),
         ]
         for trainer, seconds, part in rows:
@@ -235,11 +249,12 @@ def report(r: dict) -> str:
     seeded = {name: c["seeds"] for name, c in r["cases"].items() if "seeds" in c}
     if seeded:
         lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean ± standard error, min-max; the rows above are the first seed):", "",
-                  "| agent | seeds | authors' loop | pwconvert default fit | mean time: authors / ours |", "|---|---|---|---|---|"]
+                  "| agent | seeds | authors' loop | pwconvert default fit | pwconvert on the actions alone | mean time: authors / ours |", "|---|---|---|---|---|---|"]
+        spread = lambda m: f"{_pct(m['held_out'])} ± {_pct(m['standard_error'])} ({_pct(m['min'])}-{_pct(m['max'])})"  # noqa: E731
         for name, sd in seeded.items():
-            a, b = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"]
-            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {_pct(a['held_out'])} ± {_pct(a['standard_error'])} ({_pct(a['min'])}-{_pct(a['max'])}) | "
-                         f"{_pct(b['held_out'])} ± {_pct(b['standard_error'])} ({_pct(b['min'])}-{_pct(b['max'])}) | {a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
+            a, b, c = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"], sd["pwconvert_actions_alone_mean"]
+            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {spread(a)} | {spread(b)} | {spread(c)} | "
+                         f"{a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
     lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
     for name, c in r["cases"].items():
         path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])

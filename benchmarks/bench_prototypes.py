@@ -75,8 +75,9 @@ def _fidelity(manifest, data, splits, black_box, actions, chosen) -> dict:
     weights = np.zeros((actions.space.size, len(chosen)), np.float32)
     for j, p in enumerate(chosen):
         weights[p.action, j] = p.spec.weight
-    first = train_pwnet(prototype_latents, weights, (), latents, targets, splits, manifest.training, actions)
-    trained = dagger(first, prototype_latents, weights, (), latents, targets, splits, manifest, black_box, actions).trained
+    agent_values = data.extras["outputs"] if black_box.q_values else None
+    first = train_pwnet(prototype_latents, weights, (), latents, targets, splits, manifest.training, actions, agent_values=agent_values)
+    trained = dagger(first, prototype_latents, weights, (), latents, targets, splits, manifest, black_box, actions, agent_values=agent_values).trained
     spec = manifest.evaluation
     visited = run_episodes(manifest.env, wrapper_policy(trained.model, black_box, actions), seed=spec.seed, episodes=spec.episodes,
                            num_envs=manifest.data.num_envs, keep_obs=False)

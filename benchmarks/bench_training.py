@@ -22,7 +22,7 @@ def _ours(data, config, train_rows=None, test_rows=None):
     from pwconvert.pipeline.train import Splits, train_pwnet
 
     splits = data.splits if train_rows is None else Splits(train_rows, np.zeros(0, np.int64), test_rows, "episode")
-    return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, splits, config, data.actions)
+    return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, splits, config, data.actions, agent_values=data.agent_values)
 
 
 def _resampled(data, rows: int, count: int, seed: int = 0):
@@ -36,7 +36,8 @@ def _resampled(data, rows: int, count: int, seed: int = 0):
     prototype_latents = latents[rng.integers(0, rows, count)]
     weights = np.zeros((actions, count), np.float32)
     weights[np.arange(count) % actions, np.arange(count)] = 1.0
-    return replace(data, latents=latents, targets=data.targets[picks], prototype_latents=prototype_latents, weights=weights)
+    values = None if data.agent_values is None else data.agent_values[picks]
+    return replace(data, latents=latents, targets=data.targets[picks], prototype_latents=prototype_latents, weights=weights, agent_values=values)
 
 
 def run() -> dict:

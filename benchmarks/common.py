@@ -79,6 +79,8 @@ class ExampleData:
     splits: object
     prototype_latents: np.ndarray
     weights: np.ndarray
+    agent_values: np.ndarray | None
+    """The black box's action values on the data for a value-based agent (pwconvert's trainer learns them), else None."""
 
 
 def example_data(name: str, agent: str, manifest_path: Path | None = None, agent_path: Path | None = None) -> ExampleData:
@@ -102,7 +104,7 @@ def example_data(name: str, agent: str, manifest_path: Path | None = None, agent
         weights[proto.action, j] = proto.spec.weight
     return ExampleData(
         manifest, black_box, actions, data.extras["latents"], actions.normalized(data.actions), splits,
-        black_box.latents(np.stack([p.state for p in prototypes])), weights,
+        black_box.latents(np.stack([p.state for p in prototypes])), weights, data.extras["outputs"] if black_box.q_values else None,
     )
 
 

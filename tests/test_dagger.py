@@ -17,6 +17,7 @@ from pwconvert.manifest import load_manifest
 from pwconvert.pipeline.fidelity import clustered_se
 from pwconvert.pipeline.train import Splits
 from pwconvert.pipeline.wrap import wrap
+from pwconvert.runtime.integrity import MODEL_CARD
 
 DQN = ROOT / "examples" / "lunarlander_dqn"
 
@@ -40,6 +41,8 @@ def test_dagger_improves_on_policy_agreement_of_a_dqn(tmp_path: Path) -> None:
     assert kept >= 1, rounds  # a DAgger-trained wrapper was kept over the first fit ...
     assert rounds[kept]["value"] >= rounds[0]["value"] + 0.05, rounds  # ... because it agrees more where it drives
     assert meta["training"]["dagger"] == 2
+    assert meta["training"]["value_targets_temperature"] > 0  # the heads learned the DQN's values, not its actions alone
+    assert "learning the agent's action values" in (result.bundle / MODEL_CARD).read_text()
     assert [{k: v for k, v in r.items() if k != "train_seconds"} for r in result.dagger] == rounds
 
 
@@ -55,7 +58,8 @@ class _Visited:
     def __init__(self) -> None:
         self.actions = np.zeros(4, np.int64)
         self.episode = np.array([0, 0, 1, 1])
-        self.extras = {"latents": np.zeros((4, 3), np.float32), "reference": np.zeros(4, np.int64), "reference_outputs": np.zeros((4, 2), np.float32)}
+        self.extras = {"latents": np.zeros((4, 3), np.float32), "reference": np.zeros(4, np.int64),
+                       "reference_outputs": np.arange(8, dtype=np.float32).reshape(4, 2) + 100}
 
     def __len__(self) -> int:
         return 4
@@ -64,8 +68,9 @@ class _Visited:
         return None
 
 
-def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0):
-    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se."""
+def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0, fits: list | None = None):
+    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se.
+    `fits` collects each retraining's (latents, agent_values)."""
     import pwconvert.pipeline.dagger as dagger_module
 
     scores = iter(agreement)
@@ -73,14 +78,19 @@ def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], pa
     monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(scores), "states": 4, "se": se})
     monkeypatch.setattr(dagger_module, "wrapper_policy", lambda *a, **k: None)
     trained = iter(range(1, 100))
-    monkeypatch.setattr(dagger_module, "train_pwnet", lambda *a, **k: SimpleNamespace(model=None, seconds=0.0, name=next(trained)))
+    def retrain(*args, **kwargs):
+        if fits is not None:
+            fits.append((args[3], kwargs["agent_values"]))
+        return SimpleNamespace(model=None, seconds=0.0, name=next(trained))
+
+    monkeypatch.setattr(dagger_module, "train_pwnet", retrain)
     manifest = load_manifest(DQN / "manifest.yaml")
     manifest = replace(manifest, training=replace(manifest.training, dagger=len(agreement) - 1, dagger_patience=patience, dagger_episodes=2))
     first = SimpleNamespace(model=None, seconds=0.0, name=0)
     splits = Splits(np.arange(4), np.arange(4, 6), np.arange(6, 8), "episode")
     actions = SimpleNamespace(normalized=lambda x: x, space=None)
     return dagger_module.dagger(first, np.zeros((2, 3)), np.eye(2), (), np.zeros((8, 3), np.float32), np.zeros(8, np.int64), splits,
-                                manifest, SimpleNamespace(q_values=True), actions)
+                                manifest, SimpleNamespace(q_values=True), actions, agent_values=np.zeros((8, 2), np.float32))
 
 
 def test_one_dip_does_not_end_dagger(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -102,6 +112,16 @@ def test_a_gain_within_the_noise_does_not_keep_dagger_going(monkeypatch: pytest.
     assert result.kept == 1 and result.trained.name == 1  # the wrapper measured best is still the one kept
     result = _scripted_dagger(monkeypatch, [0.9993, 0.9994, 0.9991, 0.9999], patience=2, se=0.0)
     assert [r["round"] for r in result.rounds] == [0, 1, 2, 3]  # measured exactly, 99.94% was a gain
+
+
+def test_dagger_retrains_on_the_action_values_of_the_states_it_visited(monkeypatch: pytest.MonkeyPatch) -> None:
+    fits: list = []
+    _scripted_dagger(monkeypatch, [0.5, 0.7, 0.9], patience=2, fits=fits)
+    visited = _Visited().extras["reference_outputs"]
+    assert [len(latents) for latents, _ in fits] == [12, 16]  # the data's 8 states, then 4 more each round
+    for round_, (latents, values) in enumerate(fits, start=1):
+        assert len(values) == len(latents)  # one row of values per latent, in the same order
+        assert np.array_equal(values[:8], np.zeros((8, 2))) and np.array_equal(values[8:], np.concatenate([visited] * round_))
 
 
 def test_the_standard_error_treats_an_episode_as_one_unit() -> None:

@@ -132,3 +132,56 @@ def test_training_threads_are_restored() -> None:
     z, labels = _clusters(600)
     _fit_with(TrainingConfig(prototype_size=8, epochs=1, threads=1, seed=0), z, labels)
     assert torch.get_num_threads() == before
+
+
+def test_value_targets_are_the_values_softmax_at_a_share_of_their_typical_margin() -> None:
+    from pwconvert.pipeline.train import value_targets
+
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(200, 3)) * 5.0
+    rows = np.arange(150)
+    targets, tau = value_targets(values, rows, 0.5)
+    top = np.sort(values[rows], axis=1)
+    assert tau == pytest.approx(0.5 * np.median(top[:, -1] - top[:, -2]))  # the training rows' margin, not all rows'
+    expected = np.exp(values / tau) / np.exp(values / tau).sum(axis=1, keepdims=True)
+    assert np.allclose(targets.numpy(), expected, atol=1e-6)
+    scaled, scaled_tau = value_targets(1000.0 * values + 7.0, rows, 0.5)  # another unit and offset: the same targets
+    assert scaled_tau == pytest.approx(1000.0 * tau) and np.allclose(scaled.numpy(), targets.numpy(), atol=1e-5)
+    assert value_targets(values, rows, 0.0) is None  # value_temperature 0: hard labels
+    assert value_targets(np.ones((200, 3)), rows, 0.5) is None  # every state tied: no margin to scale by
+    assert value_targets(values[:, :1], rows, 0.5) is None  # one output, not one value per action
+
+
+def test_a_value_based_agent_is_distilled_a_near_tie_stays_near_even() -> None:
+    """Two clusters where action 0 is best: by far in one, by a hair over action 1 in the other. Learned from the
+    values, the wrapper's confidence follows theirs (surer in the first, near-even in the second); from the action
+    alone, it is sure in both."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    cluster = rng.integers(0, 4, n)  # 0, 1, 2: action 0, 1, 2 best by 10; 3: action 0 over action 1 by 0.2
+    centres = rng.normal(size=(4, 16)) * 3
+    latents = (centres[cluster] + rng.normal(size=(n, 16))).astype(np.float32)
+    values = np.zeros((n, 3), np.float32)
+    values[np.arange(n), np.minimum(cluster, 2) * (cluster < 3)] = 10.0
+    values[cluster == 3] = [10.0, 9.8, 0.0]
+    labels = values.argmax(axis=1)
+    episode = np.repeat(np.arange(n // 100), 100)
+    splits = split_rows(episode, 0.2, 0.1, 0)
+    protos = np.stack([latents[splits.train][cluster[splits.train] == a][0] for a in range(3)])
+
+    def confidence(temperature: float) -> tuple[float, float, float]:
+        config = TrainingConfig(prototype_size=8, epochs=15, batch_size=128, seed=0, value_temperature=temperature)
+        result = train_pwnet(protos, np.eye(3, dtype=np.float32), (), latents, labels, splits, config, ActionMap(DISCRETE), agent_values=values)
+        test = splits.test
+        with torch.no_grad():
+            p = torch.softmax(result.model(torch.as_tensor(latents[test]))[0], dim=1).max(dim=1).values.numpy()
+        return float(p[cluster[test] == 0].mean()), float(p[cluster[test] == 3].mean()), result.temperature
+
+    sure, tied, tau = confidence(0.5)
+    assert tau == pytest.approx(5.0)  # half the median margin, 10
+    assert sure == pytest.approx(0.787, abs=0.05)  # softmax([2, 0, 0]) tops at 0.787
+    assert tied == pytest.approx(0.48, abs=0.05)  # softmax([2, 1.96, 0]) tops at 0.48
+    hard_sure, hard_tied, hard_tau = confidence(0.0)
+    assert hard_tau is None and hard_sure > 0.9 and hard_tied > 0.9  # the action alone: a certainty the agent lacks

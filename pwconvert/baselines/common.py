@@ -37,6 +37,11 @@ class Setting:
     def latents(self) -> np.ndarray:
         return self.data.extras["latents"]
 
+    @property
+    def agent_values(self) -> np.ndarray | None:
+        """The black box's action values, which pwconvert's trainer learns for a value-based agent (else None)."""
+        return self.data.extras["outputs"] if self.black_box.q_values else None
+
     def latent_policy(self, values_of) -> Policy:
         """A Policy from a function latents (B, L) -> action values (B, M), acting as the bundle's graph does."""
         space = self.actions.space

@@ -18,7 +18,8 @@ def _train(setting: Setting, manifest: Manifest, seed: int) -> Policy:
     prototype_latents = setting.black_box.latents(np.stack([p.state for p in chosen]))
     activations = () if setting.actions.space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
     config = replace(manifest.training, seed=seed)
-    trained = train_pwnet(prototype_latents, setting.weights, activations, setting.latents, setting.targets, setting.splits, config, setting.actions)
+    trained = train_pwnet(prototype_latents, setting.weights, activations, setting.latents, setting.targets, setting.splits, config, setting.actions,
+                          agent_values=setting.agent_values)
     return setting.latent_policy(torch_values(trained.model))
 
 

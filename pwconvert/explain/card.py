@@ -261,8 +261,10 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def training_text(training: dict[str, Any]) -> str:
-    """`70 epochs (stopped: patience; best 55)`, and the DAgger setting."""
+    """`70 epochs (stopped: patience; best 55)`, what the heads learned, and the DAgger setting."""
     run = training.get("epochs_run", training.get("epochs"))
     why = f"stopped: {training['stopped']}; " if training.get("stopped") else ""
+    tau = training.get("value_targets_temperature")
+    learned = f", learning the agent's action values (softmax at temperature {tau:.3g})" if tau else ""
     dagger = f", then up to {training['dagger']} DAgger rounds" if training.get("dagger") else ""
-    return f"{run} epochs ({why}best {training['best_epoch']}){dagger}"
+    return f"{run} epochs ({why}best {training['best_epoch']}){learned}{dagger}"

@@ -202,13 +202,17 @@ class TrainingConfig:
     """Budget of optimizer steps per fit, whatever the stopping rule."""
     max_seconds: float | None = None
     """Optional wall-clock budget per fit (a wrap that hits it is no longer reproducible to the byte)."""
-    batch_size: int = 512
+    batch_size: int = 256
     lr: float = 0.02
     """Adam learning rate."""
     lr_decay: float = 0.9
     """Exponential learning-rate decay per epoch."""
     eps: float = 1e-5
     """Similarity epsilon: the maximum similarity is log(1/eps)."""
+    value_temperature: float = 0.5
+    """Value-based agents only: the heads learn softmax(Q / tau), tau this fraction of the median gap between the best
+    two action values on the training states, instead of the best action alone (0: the best action alone, the paper's
+    loss). Near-tied values then teach a near-even choice rather than a certainty."""
     seed: int = 0
     holdout: float = 0.2
     """Fraction of episodes held out to measure fidelity; never trained on."""

@@ -74,8 +74,12 @@ def dagger(
     black_box: BlackBox,
     actions: ActionMap,
     show_progress: bool = False,
+    agent_values: np.ndarray | None = None,
 ) -> DaggerResult:
-    """Up to `training.dagger` rounds of drive, label, aggregate and retrain after the first fit."""
+    """Up to `training.dagger` rounds of drive, label, aggregate and retrain after the first fit.
+
+    `agent_values`: the black box's action values on the data (value-based agents), extended with theirs on the
+    visited states, for the heads to learn as the first fit did."""
     config = manifest.training
     if config.dagger == 0:
         return DaggerResult(first)
@@ -102,12 +106,15 @@ def dagger(
             new = len(latents) + np.arange(len(visited))
             latents = np.concatenate([latents, visited.extras["latents"]])
             targets = np.concatenate([targets, actions.normalized(visited.extras["reference"])])
+            if agent_values is not None:
+                agent_values = np.concatenate([agent_values, visited.extras["reference_outputs"]])
             val_episodes = _validation_episodes(per_round, config.validation, rng)
             in_val = np.isin(visited.episode, val_episodes)
             train_rows.append(new[~in_val])
             val_rows.append(new[in_val])
             aggregated = Splits(np.concatenate(train_rows), np.concatenate(val_rows), splits.test, splits.unit)
-            current = train_pwnet(prototype_latents, weights, activations, latents, targets, aggregated, replace(config, seed=config.seed + round_ + 1), actions, start=current.model)
+            current = train_pwnet(prototype_latents, weights, activations, latents, targets, aggregated, replace(config, seed=config.seed + round_ + 1), actions,
+                                  start=current.model, agent_values=agent_values)
             result.rounds[-1]["train_seconds"] = current.seconds
     result.trained = best
     return result

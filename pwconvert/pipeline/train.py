@@ -1,7 +1,10 @@
 """Train the PW-Net heads to imitate the black box, on cached latents only (the encoder is frozen).
 
 Loss as in the paper: cross-entropy against the black box's action for discrete action spaces, MSE against
-its action for continuous ones. Data is split by episode, so the held-out fidelity is measured on whole
+its action for continuous ones. Value-based agents (DQN family) are distilled instead: the heads learn the softmax
+of the agent's action values at a temperature set by their typical margin, so a state where two actions are worth
+almost the same teaches "either, this one slightly", not a certainty the agent does not have (hard labels there
+make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is measured on whole
 episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
 """
 
@@ -69,10 +72,27 @@ class TrainResult:
     """Optimizer steps taken."""
     stopped: str = ""
     """Why training stopped: 'epochs', 'patience', 'max_steps' or 'max_seconds'."""
+    temperature: float | None = None
+    """The softmax temperature of the action values learned (value-based agents), in their units; None: hard labels."""
 
 
-def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap) -> tuple[float, float]:
-    """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks."""
+def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tuple[torch.Tensor, float] | None:
+    """(softmax(values / tau) for every state, tau): tau is `fraction` of the median gap between the best two action
+    values on `rows` (the training states), so the targets do not depend on the values' scale. None where that gap
+    is not positive (values that are all tied, or one column per action is missing): hard labels then."""
+    if fraction <= 0 or values.ndim != 2 or values.shape[1] < 2 or len(rows) == 0:
+        return None
+    top = np.sort(values[rows].astype(np.float64), axis=1)[:, -2:]
+    tau = fraction * float(np.median(top[:, 1] - top[:, 0]))
+    if not (math.isfinite(tau) and tau > 0):
+        return None
+    return torch.softmax(torch.as_tensor(values, dtype=torch.float64) / tau, dim=1).float(), tau
+
+
+def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap, soft: torch.Tensor | None = None) -> tuple[float, float]:
+    """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks.
+
+    `soft`: the split's value targets (see `value_targets`), which the loss is then measured against."""
     hits, sq_err, loss, n = 0.0, 0.0, 0.0, len(z)
     if n == 0:
         return float("nan"), float("nan")
@@ -84,7 +104,8 @@ def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: Acti
         for start in range(0, n, _EVAL_CHUNK):
             values, _ = model(z[start : start + _EVAL_CHUNK])
             target = targets[start : start + _EVAL_CHUNK]
-            loss += float(_loss(model, values, target, discrete)) * len(target)
+            learned = target if soft is None else soft[start : start + _EVAL_CHUNK]
+            loss += float(_loss(model, values, learned, discrete)) * len(target)
             if discrete:
                 hits += float((values.argmax(dim=-1) == target).sum())
             else:
@@ -94,6 +115,7 @@ def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: Acti
 
 
 def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """`target`: actions (class indices, or continuous actions), or value targets (one probability per action)."""
     if discrete:
         return F.cross_entropy(values, target)
     return F.mse_loss(model.activate(values), target)
@@ -133,13 +155,16 @@ def train_pwnet(
     actions: ActionMap,
     show_progress: bool = False,
     start: PWNet | None = None,
+    agent_values: np.ndarray | None = None,
 ) -> TrainResult:
     """Train the heads with Adam and exponential learning-rate decay until validation stops improving.
 
     `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
     follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
     for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
-    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds).
+    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds). `agent_values`: the black box's
+    action values per state, for a value-based agent: the heads then learn them (`value_targets`, at
+    `value_temperature`), and accuracy is still measured against the agent's action.
     """
     with _threads(config.threads):
         started = time.perf_counter()
@@ -156,6 +181,9 @@ def train_pwnet(
         z_val, y_val = z[splits.val], y[splits.val]
         discrete = actions.space.discrete
         metric = "accuracy" if discrete else "mse"
+        distilled = value_targets(agent_values, splits.train, config.value_temperature) if discrete and agent_values is not None else None
+        learned, temperature = distilled if distilled is not None else (y, None)
+        l_train, s_val = learned[splits.train], (None if temperature is None else learned[splits.val])
         history: list[dict[str, float]] = []
         best_score, best_epoch, best_state = None, 0, None
         best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
@@ -169,7 +197,7 @@ def train_pwnet(
                 total = 0.0
                 for batch in order.split(config.batch_size):
                     values, _ = model(z_train[batch])
-                    loss = _loss(model, values, y_train[batch], discrete)
+                    loss = _loss(model, values, l_train[batch], discrete)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()
@@ -183,7 +211,7 @@ def train_pwnet(
                 status = f"loss {entry['train_loss']:.4f}"
                 watched = entry["train_loss"]
                 if len(z_val):
-                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions)
+                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions, s_val)
                     status += f"  val {metric} {entry['val_' + metric]:.4f}"
                     watched = entry["val_loss"]
                     if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
@@ -210,4 +238,4 @@ def train_pwnet(
         scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
         if len(z_val):
             scores["val"] = fidelity(model, z_val, y_val, actions)[0]
-        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped)
+        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped, temperature)

@@ -168,10 +168,13 @@ def wrap(
     activations = () if action_space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
 
     latents, targets = data.extras["latents"], actions.normalized(data.actions)
+    agent_values = data.extras["outputs"] if black_box.q_values else None
     with stage("train"):
-        first = train_pwnet(prototype_latents, weights, activations, latents, targets, splits, manifest.training, actions, show_progress)
+        first = train_pwnet(prototype_latents, weights, activations, latents, targets, splits, manifest.training, actions, show_progress,
+                            agent_values=agent_values)
     with stage("dagger"):
-        rounds = dagger(first, prototype_latents, weights, activations, latents, targets, splits, manifest, black_box, actions, show_progress)
+        rounds = dagger(first, prototype_latents, weights, activations, latents, targets, splits, manifest, black_box, actions, show_progress,
+                        agent_values)
     trained = rounds.trained
     policy = ExportedPolicy(trained.model, actions).eval()
 
