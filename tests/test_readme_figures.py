@@ -352,6 +352,11 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/held_out"),
       Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/standard_error"),
       J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/standard_error"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
+    F("this run meets the time everywhere (the DQN only just: {:.0f}x over the mean of its {} seeds), and meets the held-out accuracy on the DQN, "
+      "where learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds) makes the difference",
+      Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds")),
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"),
+      J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),

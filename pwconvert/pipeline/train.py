@@ -4,8 +4,8 @@ Loss as in the paper: cross-entropy against the black box's action for discrete 
 its action for continuous ones. Value-based agents (DQN family) are distilled instead: the heads learn the softmax
 of the agent's action values at a temperature set by their typical margin, so a state where two actions are worth
 almost the same teaches "either, this one slightly", not a certainty the agent does not have (hard labels there
-make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is measured on whole
-episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
+make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is
+measured on whole episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
 """
 
 from __future__ import annotations
@@ -89,10 +89,10 @@ def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tupl
     return torch.softmax(torch.as_tensor(values, dtype=torch.float64) / tau, dim=1).float(), tau
 
 
-def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap, soft: torch.Tensor | None = None) -> tuple[float, float]:
+def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap, learned: torch.Tensor | None = None) -> tuple[float, float]:
     """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks.
 
-    `soft`: the split's value targets (see `value_targets`), which the loss is then measured against."""
+    `learned`: the split's value targets (`value_targets`) where the heads learn those: the loss is theirs."""
     hits, sq_err, loss, n = 0.0, 0.0, 0.0, len(z)
     if n == 0:
         return float("nan"), float("nan")
@@ -104,8 +104,8 @@ def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: Acti
         for start in range(0, n, _EVAL_CHUNK):
             values, _ = model(z[start : start + _EVAL_CHUNK])
             target = targets[start : start + _EVAL_CHUNK]
-            learned = target if soft is None else soft[start : start + _EVAL_CHUNK]
-            loss += float(_loss(model, values, learned, discrete)) * len(target)
+            goal = target if learned is None else learned[start : start + _EVAL_CHUNK]
+            loss += float(_loss(model, values, goal, discrete)) * len(target)
             if discrete:
                 hits += float((values.argmax(dim=-1) == target).sum())
             else:
@@ -162,8 +162,8 @@ def train_pwnet(
     `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
     follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
     for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
-    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds). `agent_values`: the black box's
-    action values per state, for a value-based agent: the heads then learn them (`value_targets`, at
+    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds). `agent_values`: the black
+    box's action values per state, for a value-based agent: the heads then learn them (`value_targets`, at
     `value_temperature`), and accuracy is still measured against the agent's action.
     """
     with _threads(config.threads):
@@ -183,7 +183,7 @@ def train_pwnet(
         metric = "accuracy" if discrete else "mse"
         distilled = value_targets(agent_values, splits.train, config.value_temperature) if discrete and agent_values is not None else None
         learned, temperature = distilled if distilled is not None else (y, None)
-        l_train, s_val = learned[splits.train], (None if temperature is None else learned[splits.val])
+        learned_train, learned_val = learned[splits.train], (None if temperature is None else learned[splits.val])
         history: list[dict[str, float]] = []
         best_score, best_epoch, best_state = None, 0, None
         best_loss, since, steps, stopped, epoch = math.inf, 0, 0, "", 0
@@ -197,7 +197,7 @@ def train_pwnet(
                 total = 0.0
                 for batch in order.split(config.batch_size):
                     values, _ = model(z_train[batch])
-                    loss = _loss(model, values, l_train[batch], discrete)
+                    loss = _loss(model, values, learned_train[batch], discrete)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()
@@ -211,7 +211,7 @@ def train_pwnet(
                 status = f"loss {entry['train_loss']:.4f}"
                 watched = entry["train_loss"]
                 if len(z_val):
-                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions, s_val)
+                    entry["val_" + metric], entry["val_loss"] = fidelity(model, z_val, y_val, actions, learned_val)
                     status += f"  val {metric} {entry['val_' + metric]:.4f}"
                     watched = entry["val_loss"]
                     if _better(metric, (entry["val_" + metric], entry["val_loss"]), best_score):
