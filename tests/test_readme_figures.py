@@ -327,8 +327,8 @@ FIGURES: list[Figure] = [
     F("as for any custom Q-network): {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
       J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
       J(UNSEEN, f"{DUELING_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{DUELING_INIT}/evaluation/black_box/mean")),
-    F("the value-based agents agree exactly a little more often (DQN {:.2%}, QR-DQN {:.2%}, the dueling net {:.2%}; the A2C {:.2%} against {:.2%}) at the same near-tie "
-      "agreement, but the black box's confidence at their least sure prototype ranks {:.1%}, {:.1%} and {:.1%} of the way up its visited states, "
+    F("the value-based agents agree exactly less often (DQN {:.2%}, QR-DQN {:.2%}, the dueling net {:.2%}; the A2C {:.2%} against {:.2%}) at the same near-tie "
+      "agreement, and the black box's confidence at their least sure prototype ranks {:.1%}, {:.1%} and {:.1%} of the way up its visited states, "
       "against {:.1%}, {:.1%} and {:.1%} with `confident`.",
       *(J(UNSEEN, f"agents/{a}/{CLASS_MEAN}/fidelity/on_policy") for a in ("dqn", "qrdqn", "dueling", "a2c")), J(UNSEEN, f"{A2C_INIT}/fidelity/on_policy"),
       *(least_confidence(f"agents/{a}/{wraps}") for wraps in (CLASS_MEAN, INIT) for a in ("dqn", "qrdqn", "dueling"))),
