@@ -1,6 +1,6 @@
 """Fidelity where it matters: pwconvert's default training and DAgger against the paper authors' training loop.
 
-    python benchmarks/bench_fidelity.py     # about 15 minutes on 2 cores; writes fidelity.json and FIDELITY.md
+    python benchmarks/bench_fidelity.py     # about 40 minutes on 2 cores; writes fidelity.json and FIDELITY.md
 
 Per agent, on the same cached latents, split and prototypes: pwconvert's default fit (the stopping rule, one
 thread), its DAgger rounds, and a re-implementation of the authors' loop (one head module per prototype,
@@ -8,8 +8,9 @@ prototypes re-encoded every batch, batch 32, 100 epochs, an evaluation pass afte
 Each wrapper then drives 30 fresh episodes (the evaluation seeds wrap uses) with the black box labelling every
 state it visits: on-policy agreement, the near-tie agreement for value-based agents, and reward beside the black
 box's on the same seeds. For value-based agents, whose default fit learns their action values, the same fit on the
-actions alone (`value_temperature: 0`, the paper's loss) is measured too, and every first fit is repeated at more
-training seeds (held-out accuracy varies by seed there). Then training time with 1 and 2 torch threads, idle and beside a busy
+actions alone (`value_temperature: 0`, the paper's loss) is measured too. Every first fit, the authors' loop's
+included, is repeated at more training seeds: one fit's held-out accuracy varies by seed by more than the trainers
+differ. Then training time with 1 and 2 torch threads, idle and beside a busy
 process.
 """
 
@@ -38,9 +39,10 @@ from reference_trainer import accuracy, train_reference  # noqa: E402
 EPISODES = 30
 REFERENCE_EPOCHS = 100
 THREAD_REPEATS = 3
-VALUE_SEEDS = 5
-"""Training seeds for value-based agents' held-out comparison: near-tied action values make one fit's held-out
-accuracy vary by several points from seed to seed, for both trainers, so the means come with their standard errors."""
+SEEDS = 5
+"""Training seeds for the held-out comparison of first fits: a fit's held-out accuracy varies from seed to seed (by
+several points on near-tied action values, by tenths of a point on the PPO agents), for both trainers, so the means
+come with their standard errors."""
 
 
 def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]:
@@ -94,7 +96,7 @@ def _case(data) -> dict:
     held_out = _held_out(ref_model, data)
     values = data.agent_values is not None
     actions_alone = _train(data, replace(config, value_temperature=0.0)) if values else None
-    seeds = _seeds(data, first, actions_alone, held_out, ref_seconds) if values else None
+    seeds = _seeds(data, first, actions_alone, held_out, ref_seconds)
     black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=seed, episodes=EPISODES, num_envs=16, keep_obs=False)
     return {
         "states": int(len(data.latents)), "train": int(len(splits.train)), "test": int(len(splits.test)),
@@ -119,7 +121,7 @@ def _case(data) -> dict:
             "held_out": held_out,
             "on_policy": _drive(_reference_policy(ref_model, data), data, seed),
         },
-        **({"seeds": seeds} if seeds else {}),
+        "seeds": seeds,
     }
 
 
@@ -138,21 +140,23 @@ def _held_out(model, data) -> float:
 
 
 def _seeds(data, first, actions_alone, ref_held_out: float, ref_seconds: float) -> dict:
-    """Held-out accuracy and training time of the trainers at VALUE_SEEDS training seeds (the first as above):
-    pwconvert's default fit, the same fit on the actions alone (the paper's loss), and the authors' loop."""
+    """Held-out accuracy and training time of the trainers at SEEDS training seeds (the first as above): pwconvert's
+    default fit, the same fit on the actions alone (the paper's loss; value-based agents only), and the authors' loop."""
     config = data.manifest.training
-    rows = {"seeds": [config.seed + k for k in range(VALUE_SEEDS)],
+    rows = {"seeds": [config.seed + k for k in range(SEEDS)],
             "pwconvert_first_fit": [{"held_out": first.fidelity["test"], "seconds": first.seconds}],
-            "pwconvert_actions_alone": [{"held_out": actions_alone.fidelity["test"], "seconds": actions_alone.seconds}],
             "authors_loop": [{"held_out": ref_held_out, "seconds": ref_seconds}]}
+    if actions_alone is not None:
+        rows["pwconvert_actions_alone"] = [{"held_out": actions_alone.fidelity["test"], "seconds": actions_alone.seconds}]
     for seed in rows["seeds"][1:]:
         fit = _train(data, replace(config, seed=seed))
         rows["pwconvert_first_fit"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
-        fit = _train(data, replace(config, seed=seed, value_temperature=0.0))
-        rows["pwconvert_actions_alone"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
+        if actions_alone is not None:
+            fit = _train(data, replace(config, seed=seed, value_temperature=0.0))
+            rows["pwconvert_actions_alone"].append({"held_out": fit.fidelity["test"], "seconds": fit.seconds})
         model, seconds = _authors_loop(data, seed)
         rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
-    for trainer in ("pwconvert_first_fit", "pwconvert_actions_alone", "authors_loop"):
+    for trainer in [t for t in ("pwconvert_first_fit", "pwconvert_actions_alone", "authors_loop") if t in rows]:
         scores = [r["held_out"] for r in rows[trainer]]
         rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5,
                                    "min": min(scores), "max": max(scores),
@@ -248,12 +252,12 @@ def report(r: dict) -> str:
         lines.append(f"- {name}: {c['authors_loop']['seconds'] / c['pwconvert_first_fit']['seconds']:.0f}x")
     seeded = {name: c["seeds"] for name, c in r["cases"].items() if "seeds" in c}
     if seeded:
-        lines += ["", "Value-based agents, held-out accuracy of the first fit over training seeds (mean ± standard error, min-max; the rows above are the first seed):", "",
+        lines += ["", "Held-out accuracy of the first fit over training seeds (mean ± standard error, min-max; the rows above are the first seed):", "",
                   "| agent | seeds | authors' loop | pwconvert default fit | pwconvert on the actions alone | mean time: authors / ours |", "|---|---|---|---|---|---|"]
         spread = lambda m: f"{_pct(m['held_out'])} ± {_pct(m['standard_error'])} ({_pct(m['min'])}-{_pct(m['max'])})"  # noqa: E731
         for name, sd in seeded.items():
-            a, b, c = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"], sd["pwconvert_actions_alone_mean"]
-            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {spread(a)} | {spread(b)} | {spread(c)} | "
+            a, b, c = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"], sd.get("pwconvert_actions_alone_mean")
+            lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {spread(a)} | {spread(b)} | {spread(c) if c else '-'} | "
                          f"{a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
     lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
     for name, c in r["cases"].items():
