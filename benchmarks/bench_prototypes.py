@@ -75,7 +75,7 @@ def _fidelity(manifest, data, splits, black_box, actions, chosen) -> dict:
     weights = np.zeros((actions.space.size, len(chosen)), np.float32)
     for j, p in enumerate(chosen):
         weights[p.action, j] = p.spec.weight
-    agent_values = data.extras["outputs"] if black_box.q_values else None
+    agent_values = black_box.values_to_learn(data.extras["outputs"])
     first = train_pwnet(prototype_latents, weights, (), latents, targets, splits, manifest.training, actions, agent_values=agent_values)
     trained = dagger(first, prototype_latents, weights, (), latents, targets, splits, manifest, black_box, actions, agent_values=agent_values).trained
     spec = manifest.evaluation

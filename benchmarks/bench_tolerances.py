@@ -143,7 +143,7 @@ def measure(name: str, agent: Path) -> dict:
     manifest, observation, black_box, actions, data, splits, prototypes, weights, activations = _collect(name, agent)
     prototype_latents = black_box.latents(np.stack([p.state for p in prototypes]))
     trained = train_pwnet(prototype_latents, weights, activations, data.extras["latents"], actions.normalized(data.actions), splits, manifest.training, actions,
-                          agent_values=data.extras["outputs"] if black_box.q_values else None)
+                          agent_values=black_box.values_to_learn(data.extras["outputs"]))
     policy = ExportedPolicy(trained.model, actions).eval()
     model = export_policy(black_box, policy, {}, uint8_input=observation.dtype == np.uint8)
     probe, u_name = _difference_graph(model)

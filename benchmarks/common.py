@@ -104,7 +104,7 @@ def example_data(name: str, agent: str, manifest_path: Path | None = None, agent
         weights[proto.action, j] = proto.spec.weight
     return ExampleData(
         manifest, black_box, actions, data.extras["latents"], actions.normalized(data.actions), splits,
-        black_box.latents(np.stack([p.state for p in prototypes])), weights, data.extras["outputs"] if black_box.q_values else None,
+        black_box.latents(np.stack([p.state for p in prototypes])), weights, black_box.values_to_learn(data.extras["outputs"]),
     )
 
 

@@ -132,6 +132,11 @@ class BlackBox:
         """The agent's own output (logits, Q-values, action means) for a batch."""
         return self._run(obs, [HEAD_OUTPUT])[0]
 
+    def values_to_learn(self, outputs: np.ndarray) -> np.ndarray | None:
+        """`outputs` (the agent's, on some states) where they are action values the wrapper's heads learn: a value-based
+        agent's; None for any other agent, whose action alone is learned."""
+        return outputs if self.q_values else None
+
     def action_map(self, space: ActionSpace) -> ActionMap:
         """How this agent turns its outputs into actions of `space`."""
         return ActionMap(space, self.squash, self.rescale)

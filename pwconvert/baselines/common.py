@@ -40,7 +40,7 @@ class Setting:
     @property
     def agent_values(self) -> np.ndarray | None:
         """The black box's action values, which pwconvert's trainer learns for a value-based agent (else None)."""
-        return self.data.extras["outputs"] if self.black_box.q_values else None
+        return self.black_box.values_to_learn(self.data.extras["outputs"])
 
     def latent_policy(self, values_of) -> Policy:
         """A Policy from a function latents (B, L) -> action values (B, M), acting as the bundle's graph does."""

@@ -168,7 +168,7 @@ def wrap(
     activations = () if action_space.discrete else tuple(a.activation or "identity" for a in manifest.actions)
 
     latents, targets = data.extras["latents"], actions.normalized(data.actions)
-    agent_values = data.extras["outputs"] if black_box.q_values else None
+    agent_values = black_box.values_to_learn(data.extras["outputs"])
     with stage("train"):
         first = train_pwnet(prototype_latents, weights, activations, latents, targets, splits, manifest.training, actions, show_progress,
                             agent_values=agent_values)
