@@ -344,19 +344,20 @@ FIGURES: list[Figure] = [
     # Performance (benchmarks/run.py, bench_fidelity.py, bench_pixels.py)
     F("`python benchmarks/run.py` (about {:.1f} minutes here)", Minutes(J(RESULTS, "benchmark_seconds"))),
     F("pwconvert's default fit takes {:.0f}x (CartPole PPO), {:.0f}x (LunarLander PPO), {:.0f}x (LunarLander DQN) and {:.0f}x (the dueling net) "
-      "less time. Its held-out accuracy is {:.2%} against the authors' {:.2%} on LunarLander PPO (one seed); on the DQN, whose near-tied values make "
-      "a fit's accuracy vary by seed, it is {:.2%} against {:.2%} (the mean over {} training seeds, standard errors {:.2%} and {:.2%}; {:.2%} after "
-      "DAgger).",
-      speedup(CARTPOLE_PPO), speedup(LUNAR_PPO), speedup(LUNAR_DQN), speedup(DUELING),
-      J(FIDELITY, f"{LUNAR_PPO}/pwconvert_first_fit/held_out"), J(FIDELITY, f"{LUNAR_PPO}/authors_loop/held_out"),
-      J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/held_out"),
-      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/standard_error"),
-      J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/standard_error"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
-    F("this run meets the time everywhere (the DQN only just: {:.0f}x over the mean of its {} seeds), and meets the held-out accuracy on the DQN, "
-      "where learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds) makes the difference",
+      "less time.",
+      speedup(CARTPOLE_PPO), speedup(LUNAR_PPO), speedup(LUNAR_DQN), speedup(DUELING)),
+    F("Over {} training seeds its held-out accuracy is {:.2%} ± {:.2%} against the authors' {:.2%} ± {:.2%} on CartPole PPO, {:.2%} ± {:.2%} against "
+      "the authors' {:.2%} ± {:.2%} on LunarLander PPO and {:.2%} ± {:.2%} against the authors' {:.2%} ± {:.2%} on the dueling net; on the DQN, whose "
+      "near-tied values make a fit's accuracy vary by several points, {:.2%} ± {:.2%} against the authors' {:.2%} ± {:.2%} ({:.2%} after DAgger).",
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)),
+      *(J(FIDELITY, f"{case}/seeds/{trainer}_mean/{key}") for case in (CARTPOLE_PPO, LUNAR_PPO, DUELING, LUNAR_DQN)
+        for trainer in ("pwconvert_first_fit", "authors_loop") for key in ("held_out", "standard_error")),
+      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
+    F("This run misses the time on the DQN ({:.0f}x over the mean of its {} seeds; the PPO agents and the dueling net meet it).",
       Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds")),
-      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"),
-      J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),))),
+    F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
+      J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
@@ -411,7 +412,7 @@ ALLOWED: dict[str, str] = {
     "| 200 of 200, 98.69% |": "paper quote (comparison table)",
     "| 216.94 vs 212.94, 97.63% |": "paper quote (comparison table)",
     # a goal the project set itself, not a measurement
-    "The aim is 30x or more at no lower fidelity:": "target",
+    "The aim is 30x or more at no lower fidelity.": "target",
     # settings, not measurements
     "when they disagree on more than 3% and the manifest does not set": "setting (pipeline.load.BATCHNORM_DISAGREEMENT)",
 }
