@@ -174,7 +174,7 @@ def wrap(
                             agent_values=agent_values)
     with stage("dagger"):
         rounds = dagger(first, prototype_latents, weights, activations, latents, targets, splits, manifest, black_box, actions, show_progress,
-                        agent_values)
+                        agent_values=agent_values)
     trained = rounds.trained
     policy = ExportedPolicy(trained.model, actions).eval()
 
