@@ -97,6 +97,22 @@ def bundle_copy(example_wrap, tmp_path: Path) -> Path:
     return target
 
 
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """An xdist worker hands its reliability counts to the controller, which prints the summary."""
+    import tally
+
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["tally"] = tally.counts()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error) -> None:
+    import tally
+
+    if "tally" in getattr(node, "workeroutput", {}):
+        tally.merge(node.workeroutput["tally"])
+
+
 def pytest_terminal_summary(terminalreporter) -> None:
     """What the reliability tests tried (malformed manifests, corrupt checkpoints, tamperings, interruptions)."""
     import tally
