@@ -16,6 +16,7 @@ file (each file's Markdown twin says how), then update README to what this test 
     benchmarks/pixels.json       python benchmarks/bench_pixels.py out/        (PIXELS.md)
     benchmarks/unfamiliar.json   python benchmarks/bench_unfamiliar.py         (UNFAMILIAR.md)
     benchmarks/examples.json     python benchmarks/bench_examples.py NAME ...  (EXAMPLES.md)
+    benchmarks/schedules.json    python benchmarks/bench_schedules.py          (SCHEDULES.md)
     benchmarks/reproduce/results/*.json   python benchmarks/reproduce/reproduce.py   (reproduce/TABLES.md)
 """
 
@@ -40,6 +41,7 @@ UNSEEN = "benchmarks/unseen.json"
 PIXELS = "benchmarks/pixels.json"
 UNFAMILIAR = "benchmarks/unfamiliar.json"
 EXAMPLES = "benchmarks/examples.json"
+SCHEDULES = "benchmarks/schedules.json"
 TABLES = "benchmarks/reproduce/results/{}.json"
 
 CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
@@ -358,6 +360,13 @@ FIGURES: list[Figure] = [
       Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),))),
     F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
+    F("Over {} training seeds ([`benchmarks/SCHEDULES.md`](benchmarks/SCHEDULES.md), `python benchmarks/bench_schedules.py`), no single change "
+      "to the schedule meets the authors' means on every agent: a patience of 12 meets CartPole PPO's ({:.2%}) but not LunarLander PPO's "
+      "({:.2%}), at {:.1f}x the default's optimizer steps on CartPole; a learning-rate decay of 0.85 comes nearest on LunarLander PPO ({:.2%}) "
+      "and lowers the DQN to {:.2%}.",
+      J(SCHEDULES, "seeds"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/patience 12/held_out"), J(SCHEDULES, f"{LUNAR_PPO}/schedules/patience 12/held_out"),
+      Ratio(J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/patience 12/steps"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/default/steps")),
+      J(SCHEDULES, f"{LUNAR_PPO}/schedules/decay 0.85/held_out"), J(SCHEDULES, f"{LUNAR_DQN}/schedules/decay 0.85/held_out")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
@@ -459,7 +468,8 @@ def test_every_cited_results_file_is_written_by_a_script() -> None:
         assert path.is_file(), f"{file} is missing"
         twin = {"benchmarks/results.json": "benchmarks/RESULTS.md", "benchmarks/fidelity.json": "benchmarks/FIDELITY.md",
                 "benchmarks/unseen.json": "benchmarks/UNSEEN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
-                "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md"}.get(file)
+                "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md",
+                "benchmarks/schedules.json": "benchmarks/SCHEDULES.md"}.get(file)
         if twin is None:  # reproduce/results/*.json: reproduce.py writes them and TABLES.md
             assert file.startswith("benchmarks/reproduce/results/") and (ROOT / "benchmarks/reproduce/reproduce.py").is_file()
             continue
