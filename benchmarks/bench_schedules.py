@@ -1,9 +1,9 @@
 """Training schedules: pwconvert's default fit against its nearest alternatives, over ten training seeds.
 
-    python benchmarks/bench_schedules.py     # about 15 minutes on 2 cores; writes schedules.json and SCHEDULES.md
+    python benchmarks/bench_schedules.py     # about 12 minutes on 2 cores; writes schedules.json and SCHEDULES.md
 
 On the agents of bench_fidelity.py (same latents, split and prototypes), each schedule is one change to the
-manifest's `training` section: a lower learning rate, a faster or slower decay, more or less patience, a smaller
+manifest's `training` section: a lower learning rate, a faster decay, more or less patience, a smaller
 batch. Each is fitted at the same ten training seeds; the held-out accuracy's mean and standard error decide, since
 one fit's accuracy varies from seed to seed by about as much as schedules differ. The authors' loop's mean over its
 seeds is read from fidelity.json (bench_fidelity.py, same latents) when that file is there.
