@@ -158,10 +158,13 @@ def _seeds(data, first, actions_alone, ref_held_out: float, ref_seconds: float) 
         rows["authors_loop"].append({"held_out": _held_out(model, data), "seconds": seconds})
     for trainer in [t for t in ("pwconvert_first_fit", "pwconvert_actions_alone", "authors_loop") if t in rows]:
         scores = [r["held_out"] for r in rows[trainer]]
-        rows[trainer + "_mean"] = {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5,
-                                   "min": min(scores), "max": max(scores),
-                                   "seconds": statistics.mean(r["seconds"] for r in rows[trainer])}
+        rows[trainer + "_mean"] = {**seed_spread(scores), "seconds": statistics.mean(r["seconds"] for r in rows[trainer])}
     return rows
+
+
+def seed_spread(scores: list[float]) -> dict[str, float]:
+    """Held-out accuracies of fits at several training seeds: their mean, standard error, min and max."""
+    return {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5, "min": min(scores), "max": max(scores)}
 
 
 def _train(data, config):

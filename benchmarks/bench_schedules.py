@@ -23,7 +23,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-from bench_fidelity import _cases, _train, _warm_up  # noqa: E402
+from bench_fidelity import _cases, _pct, _train, _warm_up, seed_spread  # noqa: E402
 from common import example_data, machine  # noqa: E402
 
 SEEDS = 10
@@ -55,8 +55,7 @@ def run() -> dict:
                 fits = [_train(data, replace(data.manifest.training, seed=seed, **changes)) for seed in range(SEEDS)]
                 scores = [fit.fidelity["test"] for fit in fits]
                 case["schedules"][label] = {
-                    "held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / SEEDS**0.5,
-                    "min": min(scores), "max": max(scores), "per_seed": scores,
+                    **seed_spread(scores), "per_seed": scores,
                     "seconds": statistics.mean(fit.seconds for fit in fits), "steps": statistics.mean(fit.steps for fit in fits),
                 }
                 print(f"  {label}: {100 * case['schedules'][label]['held_out']:.2f}%", flush=True)
@@ -69,27 +68,26 @@ def run() -> dict:
 
 def report(r: dict) -> str:
     m = r["machine"]
-    pct = lambda v: f"{100 * v:.2f}%"  # noqa: E731
     lines = [
         "# Training schedules: the default fit against its nearest alternatives",
         "",
         f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with "
         f"`python benchmarks/bench_schedules.py`. Held-out accuracy of the first fit (no DAgger), mean ± standard error over "
         f"training seeds 0-{r['seeds'] - 1}, with the fit's mean time and optimizer steps; one thread.",
+        "The dueling net carries the CartPole example's encoder and action head (tests/agents_for_tests.py), so its "
+        "latents and actions are the example's and its fits repeat the example's; it is here for the `agent.latent` path.",
     ]
-    lines.append("The dueling net carries the CartPole example's encoder and action head (tests/agents_for_tests.py), so its "
-                 "latents and actions are the example's and its fits repeat the example's; it is here for the `agent.latent` path.")
     if "authors_loop_from" in r:
         lines.append(f"The authors' loop's row is its mean over the seeds listed, from {r['authors_loop_from']['file']} "
                      f"(measured {r['authors_loop_from']['measured']}, same latents and split).")
     for name, case in r["cases"].items():
         lines += ["", f"## {name} ({case['train']} training states)", "", "| schedule | held-out accuracy | min-max | mean time | mean steps |", "|---|---|---|---|---|"]
         for label, s in case["schedules"].items():
-            lines.append(f"| {label} | {pct(s['held_out'])} ± {pct(s['standard_error'])} | {pct(s['min'])}-{pct(s['max'])} | {s['seconds']:.2f} s | {s['steps']:.0f} |")
+            lines.append(f"| {label} | {_pct(s['held_out'])} ± {_pct(s['standard_error'])} | {_pct(s['min'])}-{_pct(s['max'])} | {s['seconds']:.2f} s | {s['steps']:.0f} |")
         if "authors_loop" in case:
             a = case["authors_loop"]
-            lines.append(f"| authors' loop (seeds {', '.join(map(str, a['seeds']))}) | {pct(a['held_out'])} ± {pct(a['standard_error'])} | "
-                         f"{pct(a['min'])}-{pct(a['max'])} | {a['seconds']:.1f} s | - |")
+            lines.append(f"| authors' loop (seeds {', '.join(map(str, a['seeds']))}) | {_pct(a['held_out'])} ± {_pct(a['standard_error'])} | "
+                         f"{_pct(a['min'])}-{_pct(a['max'])} | {a['seconds']:.1f} s | - |")
     return "\n".join(lines) + "\n"
 
 
