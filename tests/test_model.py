@@ -57,6 +57,27 @@ def test_action_values_are_w_prime_times_similarities() -> None:
     torch.testing.assert_close(values, sims @ net.weights.T)
 
 
+def test_features_zero_on_the_batch_and_prototypes_can_be_left_out_of_a_training_pass() -> None:
+    """Training passes only the nonzero latent features: same values, same gradients, none for the left-out weights."""
+    net = _net(latent=8)
+    zero = torch.tensor([1, 4, 5])
+    kept = torch.tensor([0, 2, 3, 6, 7])
+    with torch.no_grad():
+        net.prototype_latents[:, zero] = 0.0
+    z = torch.randn(9, 8)
+    z[:, zero] = 0.0
+    gradients = []
+    for values in (net(z)[0], net(z[:, kept], kept)[0]):
+        net.heads.zero_grad()
+        (values * torch.arange(1.0, 3.0)).sum().backward()
+        gradients.append({name: p.grad.clone() for name, p in net.heads.named_parameters()})
+    torch.testing.assert_close(net(z[:, kept], kept)[0], net(z)[0])
+    for name in ("w1", "b1", "w2"):
+        torch.testing.assert_close(gradients[1][name], gradients[0][name])
+    assert gradients[1]["w1"][:, kept].abs().sum() > 0
+    assert torch.equal(gradients[1]["w1"][:, zero], torch.zeros(3, 3, 5))
+
+
 def test_only_the_heads_are_trainable() -> None:
     net = _net()
     trainable = {name for name, p in net.named_parameters() if p.requires_grad}

@@ -2,9 +2,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from pwconvert.manifest import TrainingConfig
 from pwconvert.pipeline.actions import ActionMap
+from pwconvert.pipeline.model import PrototypeHeads, PWNet
 from pwconvert.pipeline.train import split_rows, train_pwnet
 from pwconvert.spaces import ActionSpace
 
@@ -68,6 +70,24 @@ def test_training_is_deterministic_under_its_seed() -> None:
     b = _fit(z, labels, DISCRETE, seed=4, epochs=2)
     assert [{k: v for k, v in e.items() if k != "seconds"} for e in a.history] == [{k: v for k, v in e.items() if k != "seconds"} for e in b.history]
     np.testing.assert_array_equal(a.model.heads.w1.detach().numpy(), b.model.heads.w1.detach().numpy())
+
+
+def test_training_leaves_out_latent_features_that_are_zero_on_every_training_state(monkeypatch: pytest.MonkeyPatch) -> None:
+    """ReLU latents often carry units that never fire on the training states: their weights get no gradient, so
+    training passes leave them out; they keep their initial values and still apply on states where the unit fires."""
+    z, labels = _clusters()
+    z = np.concatenate([z, np.zeros((len(z), 4), np.float32)], axis=1)
+    widths = []
+    project = PrototypeHeads.project
+    monkeypatch.setattr(PrototypeHeads, "project", lambda self, x, features=None: widths.append((torch.is_grad_enabled(), x.shape[1])) or project(self, x, features))
+    result = _fit(z, labels, DISCRETE, epochs=3)
+    assert result.fidelity["test"] > 0.97
+    assert {width for grad, width in widths if grad} == {16}
+    assert {width for grad, width in widths if not grad} == {20}  # validation and scores: the whole latent
+    torch.manual_seed(0)
+    initial = PWNet(torch.zeros(3, 20), torch.eye(3), (), 8, 1e-5).heads.w1.detach()
+    trained = result.model.heads.w1.detach()
+    assert torch.equal(trained[:, 16:], initial[:, 16:]) and not torch.equal(trained[:, :16], initial[:, :16])
 
 
 def test_training_imitates_a_continuous_black_box() -> None:

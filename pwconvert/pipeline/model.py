@@ -76,10 +76,13 @@ class PrototypeHeads(nn.Module):
         """Every head on every latent: (B, L) -> (B, P, D)."""
         return self.project(z).transpose(0, 1)
 
-    def project(self, z: torch.Tensor) -> torch.Tensor:
-        """Every head on every latent, heads first (the layout the batched matmul produces): (B, L) -> (P, B, D)."""
-        count, latent, size = self.w1.shape
-        h = torch.addmm(self.b1.reshape(-1), z, self.w1.transpose(0, 1).reshape(latent, count * size))  # (B, P*D)
+    def project(self, z: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """Every head on every latent, heads first (the layout the batched matmul produces): (B, L) -> (P, B, D).
+
+        `features`: z holds only these latent features, the others being zero (see PWNet.similarities)."""
+        count, _, size = self.w1.shape
+        w1 = self.w1 if features is None else self.w1[:, features]
+        h = torch.addmm(self.b1.reshape(-1), z, w1.transpose(0, 1).reshape(-1, count * size))  # (B, P*D)
         h = F.relu(F.layer_norm(h.view(-1, count, size), (size,), eps=NORM_EPS))  # (B, P, D)
         return torch.baddbmm(self.b2.unsqueeze(1), h.transpose(0, 1), self.w2)  # (P, B, D)
 
@@ -119,19 +122,24 @@ class PWNet(nn.Module):
         with torch.no_grad():
             self.cached_prototypes = self.heads.own(self.prototype_latents).detach()
 
-    def similarities(self, z: torch.Tensor) -> torch.Tensor:
-        """(B, L) -> (B, P), each in (0, log(1/eps)]."""
+    def similarities(self, z: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, L) -> (B, P), each in (0, log(1/eps)].
+
+        `features` (training only): z holds just these latent features, and the others are zero on z and on every
+        prototype. Their weights then neither change the result nor get a gradient, so the first layers' matmuls
+        can leave them out (ReLU latents often have units that never fire on the training states)."""
         if self.cached_prototypes is not None:
             h, p = self.heads.project(z), self.cached_prototypes
         else:  # training: the prototypes ride along in the same batched pass, and head p's view of prototype p is kept
-            both = self.heads.project(torch.cat([z, self.prototype_latents]))  # (P, B + P, D)
+            prototypes = self.prototype_latents if features is None else self.prototype_latents[:, features]
+            both = self.heads.project(torch.cat([z, prototypes]), features)  # (P, B + P, D)
             h, p = both[:, : len(z)], torch.diagonal(both[:, len(z) :]).T  # (P, B, D), (P, D)
         d2 = (h - p.unsqueeze(1)).pow(2).sum(dim=-1).T  # (B, P)
         return torch.log((d2 + 1.0) / (d2 + self.eps))
 
-    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(action values a' (B, M), similarities (B, P))."""
-        sims = self.similarities(z)
+    def forward(self, z: torch.Tensor, features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action values a' (B, M), similarities (B, P)); `features` as in `similarities`."""
+        sims = self.similarities(z, features)
         return sims @ self.weights.T, sims
 
     def activate(self, values: torch.Tensor) -> torch.Tensor:

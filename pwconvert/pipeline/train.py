@@ -134,6 +134,15 @@ IMPROVEMENT = 1e-3
 """A validation loss counts as improved when it falls below the best so far by this fraction."""
 
 
+def _nonzero_features(z_train: torch.Tensor, prototype_latents: torch.Tensor) -> torch.Tensor | None:
+    """The latent features that are not zero on every training state and prototype; None when that is all of them.
+
+    The others' first-layer weights get an exact zero gradient, so Adam leaves them as they are and training on
+    the nonzero features alone is the same computation with fewer multiply-adds (PWNet.similarities)."""
+    nonzero = (z_train != 0).any(dim=0) | (prototype_latents != 0).any(dim=0)
+    return None if bool(nonzero.all()) else nonzero.nonzero().squeeze(1)
+
+
 @contextlib.contextmanager
 def _threads(count: int) -> Iterator[None]:
     before = torch.get_num_threads()
@@ -178,6 +187,8 @@ def train_pwnet(
         z = torch.as_tensor(latents, dtype=torch.float32)
         y = torch.as_tensor(targets)
         z_train, y_train = z[splits.train], y[splits.train]
+        features = _nonzero_features(z_train, model.prototype_latents)
+        z_fit = z_train if features is None else z_train[:, features]
         z_val, y_val = z[splits.val], y[splits.val]
         discrete = actions.space.discrete
         metric = "accuracy" if discrete else "mse"
@@ -196,7 +207,7 @@ def train_pwnet(
                 order = torch.randperm(len(z_train), generator=generator)
                 total = 0.0
                 for batch in order.split(config.batch_size):
-                    values, _ = model(z_train[batch])
+                    values, _ = model(z_fit[batch], features)
                     loss = _loss(model, values, learned_train[batch], discrete)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
