@@ -17,6 +17,7 @@ file (each file's Markdown twin says how), then update README to what this test 
     benchmarks/unfamiliar.json   python benchmarks/bench_unfamiliar.py         (UNFAMILIAR.md)
     benchmarks/examples.json     python benchmarks/bench_examples.py NAME ...  (EXAMPLES.md)
     benchmarks/schedules.json    python benchmarks/bench_schedules.py          (SCHEDULES.md)
+    benchmarks/dagger.json       python benchmarks/bench_dagger.py             (DAGGER.md)
     benchmarks/reproduce/results/*.json   python benchmarks/reproduce/reproduce.py   (reproduce/TABLES.md)
 """
 
@@ -26,6 +27,7 @@ import ast
 import functools
 import json
 import re
+import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +44,7 @@ PIXELS = "benchmarks/pixels.json"
 UNFAMILIAR = "benchmarks/unfamiliar.json"
 EXAMPLES = "benchmarks/examples.json"
 SCHEDULES = "benchmarks/schedules.json"
+DAGGER = "benchmarks/dagger.json"
 TABLES = "benchmarks/reproduce/results/{}.json"
 
 CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
@@ -181,6 +184,23 @@ def speedup(case: str) -> Calc:
     return Ratio(J(FIDELITY, f"{case}/authors_loop/seconds"), J(FIDELITY, f"{case}/pwconvert_first_fit/seconds"))
 
 
+def on_policy_value(seed: dict) -> float:
+    return seed["on_policy"]["value"]
+
+
+def reward(seed: dict) -> float:
+    return seed["on_policy"]["reward"]["mean"]
+
+
+def standard_error(values: list[float]) -> float:
+    return statistics.stdev(values) / len(values) ** 0.5
+
+
+def over_seeds(case: str, read: Callable[[dict], float], stat: Callable[[list[float]], float]) -> Calc:
+    """A statistic over bench_dagger's training seeds of one figure each seed's wrap gives."""
+    return Calc(lambda seeds: stat([read(s) for s in seeds]), (J(DAGGER, f"{case}/seeds"),))
+
+
 def node_cost(env: str) -> Calc:
     """Microseconds per graph node the wrapper adds at batch 1: the latency difference over the node difference."""
     row, prof = f"inference/{env}/batch_1", f"inference/{env}/profile_batch_1"
@@ -313,6 +333,18 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean")),
+    F("How a wrap of this agent ends varies with the training seed ([benchmarks/DAGGER.md](benchmarks/DAGGER.md), `python benchmarks/bench_dagger.py`): "
+      "over {} seeds the kept wrapper agrees with it on {:.1%} ± {:.1%} of the states it visits ({:.1%}-{:.1%}), {:.1%} within {:.0%} of the best "
+      "Q-value, and scores {:.1f} ± {:.1f} against the black box's {:.1f}, within 5% of it at {} of the {} seeds. The LunarLander PPO agent's "
+      "wrap barely moves: {:.2%} ± {:.2%} on-policy, {:.1f} ± {:.1f} against {:.1f}.",
+      over_seeds(LUNAR_DQN, lambda s: 1, len), over_seeds(LUNAR_DQN, on_policy_value, statistics.mean), over_seeds(LUNAR_DQN, on_policy_value, standard_error),
+      over_seeds(LUNAR_DQN, on_policy_value, min), over_seeds(LUNAR_DQN, on_policy_value, max),
+      over_seeds(LUNAR_DQN, lambda s: s["on_policy"]["near_tie"], statistics.mean), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      over_seeds(LUNAR_DQN, reward, statistics.mean), over_seeds(LUNAR_DQN, reward, standard_error), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"),
+      Calc(lambda seeds, bb: sum(reward(s) >= 0.95 * bb for s in seeds), (J(DAGGER, f"{LUNAR_DQN}/seeds"), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"))),
+      over_seeds(LUNAR_DQN, lambda s: 1, len),
+      over_seeds(LUNAR_PPO, on_policy_value, statistics.mean), over_seeds(LUNAR_PPO, on_policy_value, standard_error),
+      over_seeds(LUNAR_PPO, reward, statistics.mean), over_seeds(LUNAR_PPO, reward, standard_error), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
@@ -355,9 +387,10 @@ FIGURES: list[Figure] = [
       *(J(FIDELITY, f"{case}/seeds/{trainer}_mean/{key}") for case in (CARTPOLE_PPO, LUNAR_PPO, DUELING, LUNAR_DQN)
         for trainer in ("pwconvert_first_fit", "authors_loop") for key in ("held_out", "standard_error")),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
-    F("This run misses the time on the DQN ({:.0f}x over the mean of its {} seeds; the PPO agents and the dueling net meet it).",
-      Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds")),
-      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),))),
+    F("On the DQN this run's first seed misses the time ({:.0f}x) and the mean of its {} seeds meets it ({:.0f}x); the PPO agents and the dueling "
+      "net meet it by both.",
+      speedup(LUNAR_DQN), Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)),
+      Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds"))),
     F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
     F("Over {} training seeds ([`benchmarks/SCHEDULES.md`](benchmarks/SCHEDULES.md), `python benchmarks/bench_schedules.py`), no single change "
@@ -469,7 +502,7 @@ def test_every_cited_results_file_is_written_by_a_script() -> None:
         twin = {"benchmarks/results.json": "benchmarks/RESULTS.md", "benchmarks/fidelity.json": "benchmarks/FIDELITY.md",
                 "benchmarks/unseen.json": "benchmarks/UNSEEN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
                 "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md",
-                "benchmarks/schedules.json": "benchmarks/SCHEDULES.md"}.get(file)
+                "benchmarks/schedules.json": "benchmarks/SCHEDULES.md", "benchmarks/dagger.json": "benchmarks/DAGGER.md"}.get(file)
         if twin is None:  # reproduce/results/*.json: reproduce.py writes them and TABLES.md
             assert file.startswith("benchmarks/reproduce/results/") and (ROOT / "benchmarks/reproduce/reproduce.py").is_file()
             continue
