@@ -1,6 +1,6 @@
 """How much wrap's headline varies with the training seed: the default pipeline (first fit, then DAgger) at several.
 
-    python benchmarks/bench_dagger.py     # about 20 minutes on 2 cores; writes dagger.json and DAGGER.md
+    python benchmarks/bench_dagger.py     # about 15 minutes on 2 cores; writes dagger.json and DAGGER.md
 
 bench_fidelity.py runs DAgger at one training seed. Its outcome on a value-based agent moves from run to run
 (which round is kept, how often the kept wrapper ends in a state the agent never visits), so one run cannot say
@@ -13,7 +13,6 @@ reward on those seeds. The first seed is bench_fidelity's.
 from __future__ import annotations
 
 import json
-import statistics
 import sys
 from dataclasses import replace
 from datetime import datetime, timezone
@@ -23,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-from bench_fidelity import EPISODES, _drive, _pct, _reward, _train, _warm_up  # noqa: E402
+from bench_fidelity import EPISODES, _drive, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
 from common import example_data, machine  # noqa: E402
 
 SEEDS = 5
@@ -62,8 +61,10 @@ def run() -> dict:
     return results
 
 
-def _summary(values: list[float]) -> str:
-    return f"{statistics.mean(values):.4g} ± {statistics.stdev(values) / len(values) ** 0.5:.2g} ({min(values):.4g}-{max(values):.4g})"
+def _summary(values: list[float], show) -> str:
+    """Mean ± standard error (min-max) over the seeds, each figure as `show` prints it."""
+    spread = seed_spread(values)
+    return f"{show(spread['held_out'])} ± {show(spread['standard_error'])} ({show(spread['min'])}-{show(spread['max'])})"
 
 
 def report(r: dict) -> str:
@@ -88,10 +89,12 @@ def report(r: dict) -> str:
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
                          f"{_reward(score['reward'])} | {met} | {s['seconds']:.1f} s |")
-        on_policy = [100 * s["on_policy"]["value"] for s in c["seeds"]]
-        rewards = [s["on_policy"]["reward"]["mean"] for s in c["seeds"]]
-        lines += ["", f"Over the {len(c['seeds'])} seeds (mean ± standard error, min-max): on-policy accuracy {_summary(on_policy)}%, "
-                  f"reward {_summary(rewards)}" + (f", within 1% of the best value {_summary([100 * s['on_policy']['near_tie'] for s in c['seeds']])}%" if value_based else "") + "."]
+        reward = lambda v: f"{v:.1f}"  # noqa: E731
+        summary = [f"on-policy accuracy {_summary([s['on_policy']['value'] for s in c['seeds']], _pct)}"]
+        if value_based:
+            summary.append(f"within 1% of the best value {_summary([s['on_policy']['near_tie'] for s in c['seeds']], _pct)}")
+        summary.append(f"reward {_summary([s['on_policy']['reward']['mean'] for s in c['seeds']], reward)}")
+        lines += ["", f"Over the {len(c['seeds'])} seeds (mean ± standard error, min-max): {', '.join(summary)}."]
     lines.append("")
     return "\n".join(lines)
 

@@ -74,7 +74,7 @@ def test_training_is_deterministic_under_its_seed() -> None:
 
 def test_training_leaves_out_latent_features_that_are_zero_on_every_training_state(monkeypatch: pytest.MonkeyPatch) -> None:
     """ReLU latents often carry units that never fire on the training states: their weights get no gradient, so
-    training passes leave them out; they keep their initial values and still apply on states where the unit fires."""
+    training passes leave them out and they keep their initial values; validation and scores use the whole latent."""
     z, labels = _clusters()
     z = np.concatenate([z, np.zeros((len(z), 4), np.float32)], axis=1)
     widths = []
