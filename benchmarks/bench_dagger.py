@@ -20,7 +20,6 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "tests"))
 
 from bench_fidelity import EPISODES, _drive, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
 from common import example_data, machine  # noqa: E402
