@@ -56,14 +56,24 @@ def run() -> dict:
         for k in range(SEEDS):
             print(f"{name}, training seed {base + k} ...", flush=True)
             rows.append(_seed(data, base + k))
-        results["cases"][name] = {"black_box_reward": black_box.return_stats(), "seeds": rows}
+        results["cases"][name] = over_seeds({"black_box_reward": black_box.return_stats(), "seeds": rows})
     return results
 
 
-def _summary(values: list[float], show) -> str:
+def over_seeds(case: dict) -> dict:
+    """`case` with, per seed, whether its reward meets the bound, and the spread over seeds of each headline figure."""
+    bb = case["black_box_reward"]["mean"]
+    seeds = [{**s, "within_bound": s["on_policy"]["reward"]["mean"] >= bb - REWARD_BOUND * abs(bb)} for s in case["seeds"]]
+    figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds]}
+    if "near_tie" in seeds[0]["on_policy"]:
+        figures["near_tie"] = [s["on_policy"]["near_tie"] for s in seeds]
+    spread = {key: seed_spread(values, mean="mean") for key, values in figures.items()}
+    return {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds), **spread}}
+
+
+def _summary(spread: dict[str, float], show) -> str:
     """Mean ± standard error (min-max) over the seeds, each figure as `show` prints it."""
-    spread = seed_spread(values)
-    return f"{show(spread['held_out'])} ± {show(spread['standard_error'])} ({show(spread['min'])}-{show(spread['max'])})"
+    return f"{show(spread['mean'])} ± {show(spread['standard_error'])} ({show(spread['min'])}-{show(spread['max'])})"
 
 
 def report(r: dict) -> str:
@@ -84,16 +94,15 @@ def report(r: dict) -> str:
                   "|---|---|---|---|---|---|---|---|"]
         for s in c["seeds"]:
             score = s["on_policy"]
-            met = "yes" if score["reward"]["mean"] >= bb["mean"] - REWARD_BOUND * abs(bb["mean"]) else "no"
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
-                         f"{_reward(score['reward'])} | {met} | {s['seconds']:.1f} s |")
-        reward = lambda v: f"{v:.1f}"  # noqa: E731
-        summary = [f"on-policy accuracy {_summary([s['on_policy']['value'] for s in c['seeds']], _pct)}"]
+                         f"{_reward(score['reward'])} | {'yes' if s['within_bound'] else 'no'} | {s['seconds']:.1f} s |")
+        spread = c["over_seeds"]
+        summary = [f"on-policy accuracy {_summary(spread['on_policy'], _pct)}"]
         if value_based:
-            summary.append(f"within 1% of the best value {_summary([s['on_policy']['near_tie'] for s in c['seeds']], _pct)}")
-        summary.append(f"reward {_summary([s['on_policy']['reward']['mean'] for s in c['seeds']], reward)}")
-        lines += ["", f"Over the {len(c['seeds'])} seeds (mean ± standard error, min-max): {', '.join(summary)}."]
+            summary.append(f"within 1% of the best value {_summary(spread['near_tie'], _pct)}")
+        summary.append(f"reward {_summary(spread['reward'], lambda v: f'{v:.1f}')}")
+        lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min-max): {', '.join(summary)}."]
     lines.append("")
     return "\n".join(lines)
 

@@ -162,9 +162,10 @@ def _seeds(data, first, actions_alone, ref_held_out: float, ref_seconds: float) 
     return rows
 
 
-def seed_spread(scores: list[float]) -> dict[str, float]:
-    """Held-out accuracies of fits at several training seeds: their mean, standard error, min and max."""
-    return {"held_out": statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5, "min": min(scores), "max": max(scores)}
+def seed_spread(scores: list[float], mean: str = "held_out") -> dict[str, float]:
+    """A figure of fits at several training seeds (held-out accuracy unless said): its mean (under `mean`), standard
+    error, min and max."""
+    return {mean: statistics.mean(scores), "standard_error": statistics.stdev(scores) / len(scores) ** 0.5, "min": min(scores), "max": max(scores)}
 
 
 def _train(data, config):

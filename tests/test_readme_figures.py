@@ -27,7 +27,6 @@ import ast
 import functools
 import json
 import re
-import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,23 +183,6 @@ def speedup(case: str) -> Calc:
     return Ratio(J(FIDELITY, f"{case}/authors_loop/seconds"), J(FIDELITY, f"{case}/pwconvert_first_fit/seconds"))
 
 
-def on_policy_value(seed: dict) -> float:
-    return seed["on_policy"]["value"]
-
-
-def reward(seed: dict) -> float:
-    return seed["on_policy"]["reward"]["mean"]
-
-
-def standard_error(values: list[float]) -> float:
-    return statistics.stdev(values) / len(values) ** 0.5
-
-
-def over_seeds(case: str, read: Callable[[dict], float], stat: Callable[[list[float]], float]) -> Calc:
-    """A statistic over bench_dagger's training seeds of one figure each seed's wrap gives."""
-    return Calc(lambda seeds: stat([read(s) for s in seeds]), (J(DAGGER, f"{case}/seeds"),))
-
-
 def node_cost(env: str) -> Calc:
     """Microseconds per graph node the wrapper adds at batch 1: the latency difference over the node difference."""
     row, prof = f"inference/{env}/batch_1", f"inference/{env}/profile_batch_1"
@@ -337,14 +319,13 @@ FIGURES: list[Figure] = [
       "over {} seeds the kept wrapper agrees with it on {:.1%} ± {:.1%} of the states it visits ({:.1%}-{:.1%}), {:.1%} within {:.0%} of the best "
       "Q-value, and scores {:.1f} ± {:.1f} against the black box's {:.1f}, within 5% of it at {} of the {} seeds. The LunarLander PPO agent's "
       "wrap barely moves: {:.2%} ± {:.2%} on-policy, {:.1f} ± {:.1f} against {:.1f}.",
-      over_seeds(LUNAR_DQN, lambda s: 1, len), over_seeds(LUNAR_DQN, on_policy_value, statistics.mean), over_seeds(LUNAR_DQN, on_policy_value, standard_error),
-      over_seeds(LUNAR_DQN, on_policy_value, min), over_seeds(LUNAR_DQN, on_policy_value, max),
-      over_seeds(LUNAR_DQN, lambda s: s["on_policy"]["near_tie"], statistics.mean), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
-      over_seeds(LUNAR_DQN, reward, statistics.mean), over_seeds(LUNAR_DQN, reward, standard_error), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"),
-      Calc(lambda seeds, bb: sum(reward(s) >= 0.95 * bb for s in seeds), (J(DAGGER, f"{LUNAR_DQN}/seeds"), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"))),
-      over_seeds(LUNAR_DQN, lambda s: 1, len),
-      over_seeds(LUNAR_PPO, on_policy_value, statistics.mean), over_seeds(LUNAR_PPO, on_policy_value, standard_error),
-      over_seeds(LUNAR_PPO, reward, statistics.mean), over_seeds(LUNAR_PPO, reward, standard_error), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/min"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/max"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/within_bound"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"),
+      J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/standard_error"),
+      J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
