@@ -29,12 +29,16 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
     bundle_dir = tmp_path / "cartpole.pwnet"
     assert f"bundle: {bundle_dir}" in result.output.replace("\n", "")
     assert "on-policy accuracy" in result.output and "held-out accuracy" in result.output and "time: all stages" in result.output
+    assert "reward minus black box (paired by seed)" in result.output
     assert runner.invoke(app, ["validate", str(bundle_dir)]).exit_code == 0
 
     meta = json.loads((bundle_dir / "bundle.json").read_text())
     assert meta["metrics"]["fidelity"]["test"] >= 0.985  # the paper: 98.69%
     assert meta["metrics"]["fidelity"]["on_policy"] >= 0.99  # on the bundle's own trajectories (issue 13's bar)
     assert meta["metrics"]["export"]["max_abs_diff"]["similarities"] < 1e-3
+    evaluation = meta["metrics"]["evaluation"]  # every CartPole episode ends, so every one is paired
+    assert evaluation["reward_difference"]["episodes"] == evaluation["episodes"]
+    assert "| reward, this bundle minus the black box (paired by seed) |" in (bundle_dir / "README.md").read_text()
 
     manifest = load_manifest(EXAMPLE_MANIFEST)
     bundle = Bundle.load(bundle_dir)

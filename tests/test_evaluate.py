@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from conftest import EXAMPLE_AGENT
 from typer.testing import CliRunner
 
@@ -25,10 +26,12 @@ def test_json_matches_the_schema_and_the_same_seeds_give_the_same_numbers(bundle
     first = _evaluate(bundle_copy, "--agent", str(EXAMPLE_AGENT), "--episodes", "4", "--seed", "123", "--no-record")
     assert schema_errors(first, "evaluation") == []
     assert first["agent"]["is_source"] and first["fidelity"]["metric"] == "accuracy" and len(first["bundle_reward"]["returns"]) == 4
+    paired = [ours - theirs for ours, theirs in zip(first["bundle_reward"]["returns"], first["black_box_reward"]["returns"])]  # the same seeds, in order
+    assert first["reward_difference"]["episodes"] == 4 and first["reward_difference"]["mean"] == pytest.approx(sum(paired) / 4)
     assert _evaluate(bundle_copy, "--agent", str(EXAMPLE_AGENT), "--episodes", "4", "--seed", "123", "--no-record") == first
     other = _evaluate(bundle_copy, "--episodes", "4", "--seed", "9123", "--no-record")  # no episode in common with seeds 123-126
     assert other["states"] != first["states"] or other["bundle_reward"]["returns"] != first["bundle_reward"]["returns"] or other["unfamiliar_rate"] != first["unfamiliar_rate"]
-    assert "agent" not in other and schema_errors(other, "evaluation") == []
+    assert "agent" not in other and "reward_difference" not in other and schema_errors(other, "evaluation") == []
 
 
 def test_default_evaluation_reproduces_wraps_figures(example_wrap, bundle_copy: Path) -> None:
@@ -41,11 +44,12 @@ def test_default_evaluation_reproduces_wraps_figures(example_wrap, bundle_copy: 
 def test_recording_rehashes_the_bundle(bundle_copy: Path) -> None:
     before = json.loads((bundle_copy / "bundle.json").read_text())
     table = runner.invoke(app, ["evaluate", str(bundle_copy), "--agent", str(EXAMPLE_AGENT), "--episodes", "3"])
-    assert table.exit_code == 0 and "reward, black box (same seeds)" in table.output
+    assert table.exit_code == 0 and "reward, black box (same seeds)" in table.output and "reward minus black box (paired by seed)" in table.output
     after = json.loads((bundle_copy / "bundle.json").read_text())
     assert after["metrics"]["evaluate"]["episodes"] == 3 and "evaluate" not in before["metrics"]
     assert after["files"]["README.md"] != before["files"]["README.md"]
-    assert "Latest `pwconvert evaluate` (3 episodes" in (bundle_copy / "README.md").read_text()
+    card = (bundle_copy / "README.md").read_text()
+    assert "Latest `pwconvert evaluate` (3 episodes" in card and "this bundle minus the black box: " in card
     report = validate_bundle(bundle_copy)
     assert report.passed, report.text()
     assert not list(bundle_copy.glob(".*.new"))

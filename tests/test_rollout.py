@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -54,6 +56,16 @@ def test_step_budget_cuts_the_last_episodes() -> None:
     complete = data.episode_returns[data.episode_complete]
     stats = data.return_stats()
     assert stats is not None and stats["mean"] == pytest.approx(complete.mean())
+
+
+def test_return_difference_pairs_episodes_by_seed_and_skips_unfinished_ones() -> None:
+    run = run_episodes(CARTPOLE, _lean_policy, seed=0, episodes=4, num_envs=2)
+    ours = replace(run, episode_seeds=np.array([0, 1, 2, 3]), episode_returns=np.array([5.0, 6.0, 7.0, 8.0]), episode_complete=np.array([True, True, True, False]))
+    theirs = replace(run, episode_seeds=np.array([3, 2, 1, 0]), episode_returns=np.array([10.0, 20.0, 30.0, 40.0]), episode_complete=np.array([True, True, False, True]))
+    pairs = [5.0 - 40.0, 7.0 - 20.0]  # seeds 0 and 2: seed 1 did not finish for them, seed 3 not for us
+    difference = ours.return_difference(theirs)
+    assert difference == {"mean": pytest.approx(np.mean(pairs)), "se": pytest.approx(np.std(pairs, ddof=1) / np.sqrt(2)), "episodes": 2}
+    assert ours.return_difference(replace(theirs, episode_seeds=np.array([7, 8, 9, 10]))) is None
 
 
 def test_replay_renders_the_recorded_state() -> None:

@@ -136,6 +136,8 @@ def wrap(
 
 
 def _wrap_table(result: Any) -> Table:
+    from pwconvert.explain.card import difference_text
+
     table = Table(title="pwconvert wrap", show_header=True, header_style="bold")
     table.add_column("measure")
     table.add_column("value", justify="right")
@@ -149,6 +151,7 @@ def _wrap_table(result: Any) -> Table:
         explored = f", epsilon {ev['epsilon']:g}" if ev.get("epsilon") else ""
         table.add_row(f"reward, bundle ({ev['episodes']} episodes{explored})", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
+        table.add_row("reward minus black box (paired by seed)", difference_text(ev.get("reward_difference")))
     for split in ("test", "val", "train"):
         if split in result.fidelity:
             label = {"train": "training", "val": "validation", "test": "held-out"}[split]
@@ -201,6 +204,7 @@ def evaluate(
     """Reward of the bundle's ONNX policy (and, with --agent, of the black box on the same seeds) and fidelity."""
     import json
 
+    from pwconvert.explain.card import difference_text
     from pwconvert.pipeline.evaluate import RECORDED, evaluate_bundle
 
     _check_bundle(bundle)
@@ -218,6 +222,7 @@ def evaluate(
     table.add_row("reward, bundle", f"{result['bundle_reward']['mean']:.2f} ± {result['bundle_reward']['se']:.2f}")
     if "black_box_reward" in result:
         table.add_row("reward, black box (same seeds)", f"{result['black_box_reward']['mean']:.2f} ± {result['black_box_reward']['se']:.2f}")
+        table.add_row("reward minus black box (paired by seed)", difference_text(result.get("reward_difference")))
         fid = result["fidelity"]
         table.add_row(f"{fid['metric']} vs black box, visited states", f"{100 * fid['value']:.2f}%" if fid["metric"] == "accuracy" else f"{fid['value']:.4g}")
     if result["unfamiliar_rate"] is not None:

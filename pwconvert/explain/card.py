@@ -19,6 +19,13 @@ def score_text(stats: dict[str, Any] | None) -> str:
     return f"{stats['mean']:.2f} ± {stats['se']:.2f}"
 
 
+def difference_text(stats: dict[str, Any] | None) -> str:
+    """`-3.10 ± 1.20 (30 paired episodes)`: a return minus the black box's, paired by seed (Trajectories.return_difference)."""
+    if not stats:
+        return "n/a"
+    return f"{stats['mean']:+.2f} ± {stats['se']:.2f} ({stats['episodes']} paired episodes)"
+
+
 def fidelity_text(value: float | None, metric: str) -> str:
     if value is None:
         return "n/a"
@@ -93,7 +100,10 @@ def render_model_card(meta: dict[str, Any]) -> str:
     if latest:
         line = f"Latest `pwconvert evaluate` ({latest['episodes']} episodes from seed {latest['seed']}): reward {score_text(latest['bundle_reward'])}"
         if latest.get("black_box_reward"):
-            line += f" against the black box's {score_text(latest['black_box_reward'])}; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
+            line += f" against the black box's {score_text(latest['black_box_reward'])}"
+            if "reward_difference" in latest:
+                line += f" (paired by seed, this bundle minus the black box: {difference_text(latest['reward_difference'])})"
+            line += f"; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
         lines += ["", line + "."]
     familiarity = meta.get("familiarity")
     if familiarity:
@@ -253,6 +263,8 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
             (f"reward, this bundle ({evaluation['episodes']} episodes{explored})", score_text(evaluation["pwnet"])),
             ("reward, black box (same seeds" + (", same random actions)" if explored else ")"), score_text(evaluation.get("black_box"))),
         ]
+        if "reward_difference" in evaluation:
+            rows.append(("reward, this bundle minus the black box (paired by seed)", difference_text(evaluation["reward_difference"])))
     dagger = meta["metrics"].get("dagger") or {}
     if len(dagger.get("rounds", [])) > 1:
         path = " → ".join(fidelity_text(r["value"], metric) for r in dagger["rounds"])

@@ -169,6 +169,18 @@ class Trajectories:
         std = float(np.std(returns, ddof=1)) if len(returns) > 1 else 0.0
         return {"mean": float(np.mean(returns)), "se": std / float(np.sqrt(len(returns))), "std": std, "episodes": int(len(returns))}
 
+    def return_difference(self, other: Trajectories) -> dict[str, float] | None:
+        """Mean and standard error of this return minus `other`'s, paired by seed over the episodes both completed
+        (None if none did). Two policies run on the same seeds start from the same states, so the pairs' spread
+        leaves out how much the start alone moves a return: where returns spread widely from start to start, this
+        standard error can tell two close policies apart when the two means' own cannot."""
+        mine = {int(s): r for s, r, done in zip(self.episode_seeds, self.episode_returns, self.episode_complete) if done}
+        pairs = [mine[int(s)] - r for s, r, done in zip(other.episode_seeds, other.episode_returns, other.episode_complete) if done and int(s) in mine]
+        if not pairs:
+            return None
+        std = float(np.std(pairs, ddof=1)) if len(pairs) > 1 else 0.0
+        return {"mean": float(np.mean(pairs)), "se": std / float(np.sqrt(len(pairs))), "episodes": len(pairs)}
+
 
 def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
     """`policy`, with the black box's own action (and output) on every state it meets kept as extras['reference']

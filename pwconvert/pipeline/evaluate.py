@@ -113,5 +113,6 @@ def _against_black_box(
     return {
         "agent": {"file": agent.name, "sha256": digest, "is_source": digest == bundle.meta["source_agent"]["sha256"]},
         "black_box_reward": _rewards(theirs),
+        "reward_difference": ours.return_difference(theirs),
         "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, ours.extras["reference"]), "on": "states the bundle visits"},
     }

@@ -298,6 +298,7 @@ def _evaluate(graph: bytes, black_box: BlackBox, manifest: Manifest, actions: Ac
         "epsilon": spec.epsilon,
         "pwnet": ours.return_stats(),
         "black_box": theirs.return_stats(),
+        "reward_difference": ours.return_difference(theirs),
         "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
         "on_policy": on_policy(actions.space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values),
         "visited_states": len(ours),
