@@ -1,6 +1,6 @@
 """How much wrap's headline varies with the training seed: the default pipeline (first fit, then DAgger) at several.
 
-    python benchmarks/bench_dagger.py     # about 15 minutes on 2 cores; writes dagger.json and DAGGER.md
+    python benchmarks/bench_dagger.py     # about 25 minutes on 2 cores; writes dagger.json and DAGGER.md
 
 bench_fidelity.py runs DAgger at one training seed. Its outcome on a value-based agent moves from run to run
 (which round is kept, how often the kept wrapper ends in a state the agent never visits), so one run cannot say
@@ -8,6 +8,11 @@ whether a bound is met by the method or by the draw. Here, per example, on the s
 prototypes: the default first fit and DAgger rounds at each training seed, then the kept wrapper drives the 30
 evaluation episodes (wrap's seeds) with the black box labelling every state it visits, beside the black box's own
 reward on those seeds. The first seed is bench_fidelity's.
+
+Thirty episodes cannot check a 5% reward bound on an agent whose returns spread widely: the black box's own mean
+moves by more than that from one 30 seeds to the next. So both also run LONG_RUN episodes (the 30 are its first),
+and the bound is checked there too, with the wrapper's return minus the black box's paired by seed
+(Trajectories.return_difference) and its standard error.
 """
 
 from __future__ import annotations
@@ -21,59 +26,93 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from bench_fidelity import EPISODES, _drive, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
+from bench_fidelity import EPISODES, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
 from common import example_data, machine  # noqa: E402
 
 SEEDS = 5
+LONG_RUN = 300
+"""Episodes of the long run, from wrap's first evaluation seed: its first EPISODES are the evaluation's."""
 CASES = {"LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip"), "LunarLander-v3, PPO (SB3)": ("lunarlander", "agent.zip")}
 REWARD_BOUND = 0.05
 """The issue's bound: the wrapper's mean reward within 5% of the black box's."""
 
 
-def _seed(data, seed: int) -> dict:
+def _seed(data, seed: int, black_box) -> dict:
     from pwconvert.pipeline.dagger import dagger, wrapper_policy
 
     manifest = replace(data.manifest, training=replace(data.manifest.training, seed=seed))
     first = _train(data, manifest.training)
     rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, manifest, data.black_box, data.actions,
                     agent_values=data.agent_values)
-    driven = _drive(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data, manifest.evaluation.seed)
+    driven = _long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data)
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
-            "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds), "on_policy": driven}
+            "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
+            "on_policy": _scored(data, _first(driven, EPISODES), _first(black_box, EPISODES)), "long_run": _scored(data, driven, black_box)}
+
+
+def _long_run(policy, data):
+    from pwconvert.pipeline.collect import run_episodes
+
+    return run_episodes(data.manifest.env, policy, seed=data.manifest.evaluation.seed, episodes=LONG_RUN, num_envs=16, keep_obs=False)
+
+
+def _first(visited, episodes: int):
+    """The first `episodes` episodes of a run (rows are ordered by episode)."""
+    rows = visited.episode < episodes
+    return replace(visited, actions=visited.actions[rows], episode=visited.episode[rows], step=visited.step[rows],
+                   extras={key: value[rows] for key, value in visited.extras.items()}, episode_seeds=visited.episode_seeds[:episodes],
+                   episode_returns=visited.episode_returns[:episodes], episode_lengths=visited.episode_lengths[:episodes],
+                   episode_complete=visited.episode_complete[:episodes])
+
+
+def _scored(data, visited, black_box) -> dict:
+    """The wrapper's agreement where it drove, its reward, and that reward minus the black box's, paired by seed."""
+    from pwconvert.pipeline.fidelity import on_policy
+
+    score = on_policy(data.actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], data.black_box.q_values)
+    return {**score, "reward": visited.return_stats(), "reward_difference": visited.return_difference(black_box)}
 
 
 def run() -> dict:
-    from pwconvert.pipeline.collect import run_episodes
-
-    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES, "cases": {}}
+    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES,
+                     "long_run": LONG_RUN, "cases": {}}
     _warm_up()
     for name, (example, agent) in CASES.items():
         data = example_data(example, agent)
         base = data.manifest.training.seed
-        black_box = run_episodes(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), seed=data.manifest.evaluation.seed,
-                                 episodes=EPISODES, num_envs=16, keep_obs=False)
+        black_box = _long_run(lambda obs: data.black_box.act(obs, data.actions), data)
         rows = []
         for k in range(SEEDS):
             print(f"{name}, training seed {base + k} ...", flush=True)
-            rows.append(_seed(data, base + k))
-        results["cases"][name] = over_seeds({"black_box_reward": black_box.return_stats(), "seeds": rows})
+            rows.append(_seed(data, base + k, black_box))
+        results["cases"][name] = over_seeds({"black_box_reward": _first(black_box, EPISODES).return_stats(),
+                                             "black_box_long_run": black_box.return_stats(), "seeds": rows})
     return results
 
 
 def over_seeds(case: dict) -> dict:
-    """`case` with, per seed, whether its reward meets the bound, and the spread over seeds of each headline figure."""
-    bb = case["black_box_reward"]["mean"]
-    seeds = [{**s, "within_bound": s["on_policy"]["reward"]["mean"] >= bb - REWARD_BOUND * abs(bb)} for s in case["seeds"]]
-    figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds]}
+    """`case` with, per seed, whether its reward meets the bound (over the evaluation's episodes and over the long
+    run), and the spread over seeds of each headline figure."""
+    bound = lambda key: case[key]["mean"] - REWARD_BOUND * abs(case[key]["mean"])  # noqa: E731
+    seeds = [{**s, "within_bound": s["on_policy"]["reward"]["mean"] >= bound("black_box_reward"),
+              "long_run_within_bound": s["long_run"]["reward"]["mean"] >= bound("black_box_long_run")} for s in case["seeds"]]
+    figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds],
+               "long_run_reward": [s["long_run"]["reward"]["mean"] for s in seeds],
+               "long_run_difference": [s["long_run"]["reward_difference"]["mean"] for s in seeds]}
     if "near_tie" in seeds[0]["on_policy"]:
         figures["near_tie"] = [s["on_policy"]["near_tie"] for s in seeds]
     spread = {key: seed_spread(values, mean="mean") for key, values in figures.items()}
-    return {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds), **spread}}
+    return {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds),
+                                                   "long_run_within_bound": sum(s["long_run_within_bound"] for s in seeds), **spread}}
 
 
 def _summary(spread: dict[str, float], show) -> str:
-    """Mean ± standard error (min-max) over the seeds, each figure as `show` prints it."""
-    return f"{show(spread['mean'])} ± {show(spread['standard_error'])} ({show(spread['min'])}-{show(spread['max'])})"
+    """Mean ± standard error (min to max) over the seeds, each figure as `show` prints it."""
+    return f"{show(spread['mean'])} ± {show(spread['standard_error'])} ({show(spread['min'])} to {show(spread['max'])})"
+
+
+def _difference(stats: dict | None) -> str:
+    return "n/a" if stats is None else f"{stats['mean']:+.1f} ± {stats['se']:.1f}"
 
 
 def report(r: dict) -> str:
@@ -83,26 +122,36 @@ def report(r: dict) -> str:
         "",
         f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with `python benchmarks/bench_dagger.py`. "
         f"Per training seed: the default first fit and DAgger rounds on the same collected data, split and prototypes; the kept wrapper "
-        f"then drives the {r['episodes']} evaluation episodes, beside the black box on the same seeds. A reward meets the bound when it "
-        f"is at least {100 * (1 - REWARD_BOUND):.0f}% of the black box's mean (both are 30-episode means with the standard errors shown).",
+        f"then drives the {r['episodes']} evaluation episodes, beside the black box on the same seeds, and goes on to {r['long_run']} "
+        f"episodes in all (the black box too). A reward meets the bound when it is at least {100 * (1 - REWARD_BOUND):.0f}% of the black "
+        f"box's mean over the same episodes. Rewards are means with their standard errors; \"minus the black box\" is the wrapper's return "
+        "less the black box's, paired by seed, with the standard error of that paired mean.",
     ]
     for name, c in r["cases"].items():
-        bb = c["black_box_reward"]
         value_based = "near_tie" in c["seeds"][0]["on_policy"]
-        lines += ["", f"## {name} (black box: reward {_reward(bb)})", "",
-                  "| training seed | kept round of rounds run | held-out accuracy | on-policy accuracy | within 1% of best value | reward | within 5% | training time |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += ["", f"## {name}", "",
+                  f"Black box: reward {_reward(c['black_box_reward'])} over the {r['episodes']} evaluation episodes, "
+                  f"{_reward(c['black_box_long_run'])} over {r['long_run']}.", "",
+                  f"| training seed | kept round of rounds run | held-out accuracy | on-policy accuracy | within 1% of best value | reward ({r['episodes']}) "
+                  f"| minus the black box | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in c["seeds"]:
-            score = s["on_policy"]
+            score, long = s["on_policy"], s["long_run"]
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
-                         f"{_reward(score['reward'])} | {'yes' if s['within_bound'] else 'no'} | {s['seconds']:.1f} s |")
+                         f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {'yes' if s['within_bound'] else 'no'} | "
+                         f"{_reward(long['reward'])} | {_difference(long['reward_difference'])} | {'yes' if s['long_run_within_bound'] else 'no'} | "
+                         f"{s['seconds']:.1f} s |")
         spread = c["over_seeds"]
+        number = lambda v: f"{v:.1f}"  # noqa: E731
         summary = [f"on-policy accuracy {_summary(spread['on_policy'], _pct)}"]
         if value_based:
             summary.append(f"within 1% of the best value {_summary(spread['near_tie'], _pct)}")
-        summary.append(f"reward {_summary(spread['reward'], lambda v: f'{v:.1f}')}")
-        lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min-max): {', '.join(summary)}."]
+        summary += [f"reward over {r['episodes']} episodes {_summary(spread['reward'], number)}, within 5% at {spread['within_bound']} of "
+                    f"{spread['count']} seeds",
+                    f"reward over {r['long_run']} episodes {_summary(spread['long_run_reward'], number)} (minus the black box "
+                    f"{_summary(spread['long_run_difference'], number)}), within 5% at {spread['long_run_within_bound']} of {spread['count']} seeds"]
+        lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min to max): {'; '.join(summary)}."]
     lines.append("")
     return "\n".join(lines)
 
