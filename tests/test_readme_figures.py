@@ -317,13 +317,21 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean")),
     F("How a wrap of this agent ends varies with the training seed ([benchmarks/DAGGER.md](benchmarks/DAGGER.md), `python benchmarks/bench_dagger.py`): "
       "over {} seeds the kept wrapper agrees with it on {:.1%} ± {:.1%} of the states it visits ({:.1%}-{:.1%}), {:.1%} within {:.0%} of the best "
-      "Q-value, and scores {:.1f} ± {:.1f} against the black box's {:.1f}, within 5% of it at {} of the {} seeds. The LunarLander PPO agent's "
-      "wrap barely moves: {:.2%} ± {:.2%} on-policy, {:.1f} ± {:.1f} against {:.1f}.",
+      "Q-value, and scores {:.1f} ± {:.1f} against the black box's {:.1f} on the 30 evaluation episodes, within 5% of it at {} of the {} seeds. "
+      "Thirty episodes cannot settle a 5% bound on this agent: the black box's own mean is {:.1f} over its first 30 and {:.1f} over {}. Over "
+      "those {} the kept wrappers score {:.1f} ± {:.1f}, within 5% at {} of the {} seeds, and a wrapper's return minus the black box's, "
+      "paired by seed, is {:.1f} ± {:.1f} ({:.1f} to {:.1f}): a gap beyond its standard error, under 5% of the black box's mean. "
+      "The LunarLander PPO agent's wrap barely moves: {:.2%} ± {:.2%} on-policy, {:.1f} ± {:.1f} against {:.1f}.",
       J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/standard_error"),
       J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/min"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/max"),
       J(DAGGER, f"{LUNAR_DQN}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
       J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"),
       J(DAGGER, f"{LUNAR_DQN}/over_seeds/within_bound"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"),
+      J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"), J(DAGGER, f"{LUNAR_DQN}/black_box_long_run/mean"), J(DAGGER, "long_run"), J(DAGGER, "long_run"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_reward/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_within_bound"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/min"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/max"),
       J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/standard_error"),
       J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
