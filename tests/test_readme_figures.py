@@ -18,6 +18,7 @@ file (each file's Markdown twin says how), then update README to what this test 
     benchmarks/examples.json     python benchmarks/bench_examples.py NAME ...  (EXAMPLES.md)
     benchmarks/schedules.json    python benchmarks/bench_schedules.py          (SCHEDULES.md)
     benchmarks/dagger.json       python benchmarks/bench_dagger.py             (DAGGER.md)
+    benchmarks/near_ties.json    python benchmarks/bench_near_ties.py          (NEAR_TIES.md)
     benchmarks/reproduce/results/*.json   python benchmarks/reproduce/reproduce.py   (reproduce/TABLES.md)
 """
 
@@ -44,6 +45,7 @@ UNFAMILIAR = "benchmarks/unfamiliar.json"
 EXAMPLES = "benchmarks/examples.json"
 SCHEDULES = "benchmarks/schedules.json"
 DAGGER = "benchmarks/dagger.json"
+NEAR_TIES = "benchmarks/near_ties.json"
 TABLES = "benchmarks/reproduce/results/{}.json"
 
 CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
@@ -302,6 +304,13 @@ FIGURES: list[Figure] = [
     F("Peak memory of the wrap ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)): {:.0f} MB for Breakout ({} games), {:.0f} MB for CarRacing, whose {} episodes",
       J(EXAMPLES, "breakout/peak_rss_mb_process"), Code("examples/breakout/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)"),
       J(EXAMPLES, "carracing/peak_rss_mb_process"), Code("examples/carracing/manifest.yaml", r"^data:\s*\n\s+episodes: (\d+)")),
+    F("It is the weaker of the two: the black box itself, taking at random any action it values within {:.0%} of its best, scores {:.0%} on it "
+      "and {:.1%} on exact agreement, and its reward falls from {:.1f} to {:.1f}; taking any within {:.1%}, it agrees exactly on {:.1%} and "
+      "scores {:.1f} ({} episodes on the LunarLander DQN; [benchmarks/NEAR_TIES.md](benchmarks/NEAR_TIES.md), `python benchmarks/bench_near_ties.py`).",
+      Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.01/near_tie"),
+      J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.01/value"), J(NEAR_TIES, f"{LUNAR_DQN}/black_box_reward/mean"),
+      J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.01/reward/mean"), J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.001/margin"),
+      J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.001/value"), J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.001/reward/mean"), J(NEAR_TIES, "long_run")),
     # Value-based and unseen agents (bench_fidelity.py, bench_unseen.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
       "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({}, measured "
@@ -491,7 +500,8 @@ def test_every_cited_results_file_is_written_by_a_script() -> None:
         twin = {"benchmarks/results.json": "benchmarks/RESULTS.md", "benchmarks/fidelity.json": "benchmarks/FIDELITY.md",
                 "benchmarks/unseen.json": "benchmarks/UNSEEN.md", "benchmarks/pixels.json": "benchmarks/PIXELS.md",
                 "benchmarks/unfamiliar.json": "benchmarks/UNFAMILIAR.md", "benchmarks/examples.json": "benchmarks/EXAMPLES.md",
-                "benchmarks/schedules.json": "benchmarks/SCHEDULES.md", "benchmarks/dagger.json": "benchmarks/DAGGER.md"}.get(file)
+                "benchmarks/schedules.json": "benchmarks/SCHEDULES.md", "benchmarks/dagger.json": "benchmarks/DAGGER.md",
+                "benchmarks/near_ties.json": "benchmarks/NEAR_TIES.md"}.get(file)
         if twin is None:  # reproduce/results/*.json: reproduce.py writes them and TABLES.md
             assert file.startswith("benchmarks/reproduce/results/") and (ROOT / "benchmarks/reproduce/reproduce.py").is_file()
             continue
