@@ -43,6 +43,15 @@ def quick_manifest(path: Path, **overrides: object) -> Path:
 
 
 @pytest.fixture
+def wide_console(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The CLI's console wide enough that no table cell wraps. rich fixes a console's width when it is made if COLUMNS
+    and LINES are both set (pytest-xdist sets them in its workers), so COLUMNS at invoke time is not enough."""
+    import pwconvert.cli.app as cli_app
+
+    monkeypatch.setattr(cli_app.out, "_width", 400)
+
+
+@pytest.fixture
 def torchscript_agent(tmp_path: Path) -> Path:
     path = tmp_path / "mlp_script.pt"
     torch.jit.script(MLPAgent().eval()).save(str(path))

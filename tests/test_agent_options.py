@@ -14,7 +14,6 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-import pwconvert.cli.app as cli_app
 from pwconvert.agents import load_black_box
 from pwconvert.cli.app import app
 from pwconvert.errors import AgentError
@@ -305,15 +304,12 @@ def test_disagreeing_batchnorm_modes_warn_when_the_manifest_does_not_choose(tmp_
     assert batchnorm_warnings(black_box, chosen, data, actions) == [] and capsys.readouterr().err == ""
 
 
-def test_inspect_takes_a_manifest_and_init_takes_a_factory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_inspect_takes_a_manifest_and_init_takes_a_factory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, wide_console: None) -> None:
     nets = _module(tmp_path)
     weights = tmp_path / "duel_cnn.pt"
     torch.save(nets.build_duel_cnn(**CNN_KWARGS).eval().state_dict(), weights)
     manifest = _cnn_manifest(tmp_path)
     monkeypatch.chdir(tmp_path.parent)  # the factory is found beside the manifest, not from the current directory
-    # wide enough that no table cell wraps; rich fixes a console's width when it is made if COLUMNS and LINES are
-    # both set (pytest-xdist sets them in its workers), so COLUMNS at invoke time is not enough: set the console's own
-    monkeypatch.setattr(cli_app.out, "_width", 400)
     result = runner.invoke(app, ["inspect", str(weights), "--manifest", str(manifest)])
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())

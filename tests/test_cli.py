@@ -16,7 +16,7 @@ from pwconvert.errors import ExportError
 runner = CliRunner()
 
 
-def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path) -> None:
+def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path, wide_console: None) -> None:
     """The README's main job, then the bundle in onnxruntime against the black box on 30 seeded episodes."""
     from pwconvert.agents import load_black_box
     from pwconvert.manifest import load_manifest

@@ -41,7 +41,7 @@ def test_default_evaluation_reproduces_wraps_figures(example_wrap, bundle_copy: 
     assert result["fidelity"]["value"] == wrapped["fidelity_on_visited"] and result["unfamiliar_rate"] == wrapped["unfamiliar_rate"]
 
 
-def test_recording_rehashes_the_bundle(bundle_copy: Path) -> None:
+def test_recording_rehashes_the_bundle(bundle_copy: Path, wide_console: None) -> None:
     before = json.loads((bundle_copy / "bundle.json").read_text())
     table = runner.invoke(app, ["evaluate", str(bundle_copy), "--agent", str(EXAMPLE_AGENT), "--episodes", "3"])
     assert table.exit_code == 0 and "reward, black box (same seeds)" in table.output and "reward minus black box (paired by seed)" in table.output
