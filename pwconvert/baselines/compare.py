@@ -8,7 +8,6 @@ to the black box on the states the method visits (accuracy, or MSE in the action
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,7 @@ import numpy as np
 from pwconvert.baselines import METHODS, Setting
 from pwconvert.errors import ManifestError
 from pwconvert.manifest import load_manifest
-from pwconvert.pipeline.collect import labelled, run_episodes
+from pwconvert.pipeline.collect import labelled, mean_se_std, run_episodes
 from pwconvert.pipeline.envs import make_env, spaces_of
 from pwconvert.pipeline.select import check_manifest
 from pwconvert.pipeline.train import split_rows
@@ -28,9 +27,8 @@ EVALUATION_SEED = 5_000_000
 
 
 def _mean_se(values: list[float]) -> dict[str, float]:
-    array = np.asarray(values, dtype=np.float64)
-    se = float(array.std(ddof=1) / math.sqrt(len(array))) if len(array) > 1 else 0.0
-    return {"mean": float(array.mean()), "se": se, "runs": [float(v) for v in array]}
+    mean, se, _ = mean_se_std(values)
+    return {"mean": mean, "se": se, "runs": [float(v) for v in values]}
 
 
 def compare(

@@ -166,8 +166,8 @@ class Trajectories:
         returns = self.episode_returns[self.episode_complete]
         if len(returns) == 0:
             return None
-        std = float(np.std(returns, ddof=1)) if len(returns) > 1 else 0.0
-        return {"mean": float(np.mean(returns)), "se": std / float(np.sqrt(len(returns))), "std": std, "episodes": int(len(returns))}
+        mean, se, std = mean_se_std(returns)
+        return {"mean": mean, "se": se, "std": std, "episodes": int(len(returns))}
 
     def return_difference(self, other: Trajectories) -> dict[str, float] | None:
         """Mean and standard error of this return minus `other`'s, paired by seed over the episodes both completed
@@ -178,8 +178,15 @@ class Trajectories:
         pairs = [mine[int(s)] - r for s, r, done in zip(other.episode_seeds, other.episode_returns, other.episode_complete) if done and int(s) in mine]
         if not pairs:
             return None
-        std = float(np.std(pairs, ddof=1)) if len(pairs) > 1 else 0.0
-        return {"mean": float(np.mean(pairs)), "se": std / float(np.sqrt(len(pairs))), "episodes": len(pairs)}
+        mean, se, _ = mean_se_std(pairs)
+        return {"mean": mean, "se": se, "episodes": len(pairs)}
+
+
+def mean_se_std(values: Any) -> tuple[float, float, float]:
+    """Mean, standard error and sample standard deviation of independent values (both 0 for a single value)."""
+    array = np.asarray(values, dtype=np.float64)
+    std = float(array.std(ddof=1)) if len(array) > 1 else 0.0
+    return float(array.mean()), std / float(np.sqrt(len(array))), std
 
 
 def labelled(policy: Policy, black_box: object, actions: object) -> Policy:
