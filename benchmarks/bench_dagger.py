@@ -44,16 +44,22 @@ def _seed(data, seed: int, black_box) -> dict:
     first = _train(data, manifest.training)
     rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, manifest, data.black_box, data.actions,
                     agent_values=data.agent_values)
-    driven = _long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data)
+    driven = long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data.manifest)
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
             "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
             "on_policy": _scored(data, _first(driven, EPISODES), _first(black_box, EPISODES)), "long_run": _scored(data, driven, black_box)}
 
 
-def _long_run(policy, data):
+def long_run(policy, manifest):
+    """`policy`'s LONG_RUN episodes from wrap's first evaluation seed."""
     from pwconvert.pipeline.collect import run_episodes
 
-    return run_episodes(data.manifest.env, policy, seed=data.manifest.evaluation.seed, episodes=LONG_RUN, num_envs=16, keep_obs=False)
+    return run_episodes(manifest.env, policy, seed=manifest.evaluation.seed, episodes=LONG_RUN, num_envs=16, keep_obs=False)
+
+
+def within_bound(reward: dict, black_box: dict) -> bool:
+    """Whether a mean reward is within REWARD_BOUND of the black box's (return_stats of each)."""
+    return reward["mean"] >= black_box["mean"] - REWARD_BOUND * abs(black_box["mean"])
 
 
 def _first(visited, episodes: int):
@@ -80,7 +86,7 @@ def run() -> dict:
     for name, (example, agent) in CASES.items():
         data = example_data(example, agent)
         base = data.manifest.training.seed
-        black_box = _long_run(lambda obs: data.black_box.act(obs, data.actions), data)
+        black_box = long_run(lambda obs: data.black_box.act(obs, data.actions), data.manifest)
         rows = []
         for k in range(SEEDS):
             print(f"{name}, training seed {base + k} ...", flush=True)
@@ -93,9 +99,8 @@ def run() -> dict:
 def over_seeds(case: dict) -> dict:
     """`case` with, per seed, whether its reward meets the bound (over the evaluation's episodes and over the long
     run), and the spread over seeds of each headline figure."""
-    bound = lambda key: case[key]["mean"] - REWARD_BOUND * abs(case[key]["mean"])  # noqa: E731
-    seeds = [{**s, "within_bound": s["on_policy"]["reward"]["mean"] >= bound("black_box_reward"),
-              "long_run_within_bound": s["long_run"]["reward"]["mean"] >= bound("black_box_long_run")} for s in case["seeds"]]
+    seeds = [{**s, "within_bound": within_bound(s["on_policy"]["reward"], case["black_box_reward"]),
+              "long_run_within_bound": within_bound(s["long_run"]["reward"], case["black_box_long_run"])} for s in case["seeds"]]
     figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds],
                "long_run_reward": [s["long_run"]["reward"]["mean"] for s in seeds],
                "long_run_difference": [s["long_run"]["reward_difference"]["mean"] for s in seeds]}

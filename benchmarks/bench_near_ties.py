@@ -22,7 +22,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from bench_dagger import LONG_RUN, REWARD_BOUND, _difference  # noqa: E402
+from bench_dagger import LONG_RUN, _difference, long_run, within_bound  # noqa: E402
 from bench_fidelity import _pct, _reward  # noqa: E402
 from common import EXAMPLES, machine  # noqa: E402
 
@@ -48,7 +48,7 @@ def near_tie_policy(black_box, space, margin: float, rng: np.random.Generator):
 def _case(example: str, agent: str) -> dict:
     from pwconvert.agents import load_black_box
     from pwconvert.manifest import load_manifest
-    from pwconvert.pipeline.collect import labelled, run_episodes
+    from pwconvert.pipeline.collect import labelled
     from pwconvert.pipeline.envs import make_env, spaces_of
     from pwconvert.pipeline.fidelity import NEAR_TIE, on_policy
 
@@ -56,17 +56,17 @@ def _case(example: str, agent: str) -> dict:
     observation, space = spaces_of(make_env(manifest.env), manifest.env)
     black_box = load_black_box(EXAMPLES / example / agent, manifest.agent, observation)
     actions = black_box.action_map(space)
-    drive = lambda policy: run_episodes(manifest.env, policy, seed=manifest.evaluation.seed, episodes=LONG_RUN, num_envs=16, keep_obs=False)  # noqa: E731
-    theirs = drive(lambda obs: black_box.act(obs, actions))
+    theirs = long_run(lambda obs: black_box.act(obs, actions), manifest)
+    black_box_reward = theirs.return_stats()
     rows = []
     for margin in (NEAR_TIE, NEAR_TIE / 10):
         print(f"{example}: near-ties within {100 * margin:g}% broken at random ...", flush=True)
-        visited = drive(labelled(near_tie_policy(black_box, space, margin, np.random.default_rng(DRAW_SEED)), black_box, actions))
+        visited = long_run(labelled(near_tie_policy(black_box, space, margin, np.random.default_rng(DRAW_SEED)), black_box, actions), manifest)
         score = on_policy(space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values, visited.episode)
         reward = visited.return_stats()
         rows.append({"margin": margin, **score, "reward": reward, "reward_difference": visited.return_difference(theirs),
-                     "within_bound": reward["mean"] >= theirs.return_stats()["mean"] * (1 - REWARD_BOUND)})
-    return {"black_box_reward": theirs.return_stats(), "near_tie_margin": NEAR_TIE, "policies": rows}
+                     "within_bound": within_bound(reward, black_box_reward)})
+    return {"black_box_reward": black_box_reward, "near_tie_margin": NEAR_TIE, "policies": rows}
 
 
 def run() -> dict:
