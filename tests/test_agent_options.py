@@ -164,6 +164,8 @@ def test_a_tuple_output_is_split_with_agent_output_and_latent_output(mlp_weights
         np.testing.assert_array_equal(black_box.act(obs, black_box.action_map(space))[0], q.argmax(axis=1))
     with pytest.raises(AgentError, match=r"returns a tuple of 2 elements.*Set agent.output: N"):
         load_black_box(mlp_weights, AgentSpec(**factory), observation)
+    with pytest.raises(AgentError, match=r"graph has 2 outputs \(0: q \(2, 2\), 1: features \(2, 32\)\).*Set agent.output: N"):
+        load_black_box(exported, AgentSpec(), observation)
     with pytest.raises(AgentError, match=r"agent.output is 2, but the agent's forward returns 2 elements"):
         load_black_box(mlp_weights, AgentSpec(output=2, **factory), observation)
     with pytest.raises(AgentError, match=r"latent \{output: 0\} is the output the action comes from"):

@@ -63,6 +63,16 @@ def load_onnx(request: LoadRequest) -> BlackBox:
     outputs = [o.name for o in model.graph.output]
     if spec.output is not None and not 0 <= spec.output < len(outputs):
         raise AgentError(f"{path}: agent.output is {spec.output}, but the graph has {len(outputs)} output{'s' if len(outputs) > 1 else ''} ({', '.join(outputs)}). Use an index in 0..{len(outputs) - 1}.")
+    if spec.output is None and len(outputs) > 1:
+        probe = np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32)
+        try:
+            shapes = ", ".join(f"{k}: {name} {tuple(value.shape)}" for k, (name, value) in enumerate(zip(outputs, session.run(outputs, {"obs": probe}))))
+        except Exception:  # noqa: BLE001 - the batch check below says what is wrong with the graph
+            shapes = ", ".join(f"{k}: {name}" for k, name in enumerate(outputs))
+        raise AgentError(
+            f"{path}: the graph has {len(outputs)} outputs ({shapes}); pwconvert needs to know which one the action comes "
+            "from. Set agent.output: N to that output's index (and, if another output is the latent, agent.latent: {output: M})."
+        )
     output = outputs[spec.output or 0]
 
     def reference(obs: np.ndarray) -> np.ndarray:
