@@ -1,4 +1,4 @@
-"""sb3-contrib zips (QR-DQN, TQC): rebuilt like stable-baselines3's, against the models' own predict()."""
+"""sb3-contrib zips (QR-DQN, TQC, TRPO): rebuilt like stable-baselines3's, against the models' own predict()."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ CONTRIB = {
     "qrdqn-default": ("QRDQN", "CartPole-v1", {"learning_starts": 50, "buffer_size": 1000, "policy_kwargs": {"net_arch": [32]}}, 120),
     "tqc": ("TQC", "Pendulum-v1", {"learning_starts": 100, "buffer_size": 1000,
                                    "policy_kwargs": {"net_arch": [32, 32], "n_quantiles": 5, "n_critics": 2}}, 160),
+    "trpo": ("TRPO", "CartPole-v1", {"n_steps": 128, "batch_size": 64, "policy_kwargs": {"net_arch": [32, 32]}}, 256),
 }
 HEADS = {"qrdqn": "quantile_net.quantile_net.4", "qrdqn-default": "quantile_net.quantile_net.2", "tqc": "actor.mu"}
 QUANTILES = {"qrdqn": 10, "qrdqn-default": 200}
@@ -111,6 +112,15 @@ def test_tqc_reproduces_predict(contrib_zoo) -> None:
     _check_reproduces(black_box, model, env_id)
 
 
+def test_trpo_reproduces_predict(contrib_zoo) -> None:
+    model, path, env_id = contrib_zoo("trpo")
+    observation, _ = _spaces(env_id)
+    black_box = load_black_box(path, AgentSpec(), observation)
+    assert black_box.format == "sb3" and black_box.details["algorithm"] == "actor-critic (PPO/A2C)"
+    assert black_box.head.name == "action_net"
+    _check_reproduces(black_box, model, env_id)
+
+
 def _refuse(*args, **kwargs):
     raise AssertionError("pwconvert unpickled something of an SB3 zip")
 
@@ -159,7 +169,7 @@ def test_unsupported_policies_list_qrdqn_and_tqc(contrib_zoo, tmp_path: Path) ->
         return json.dumps(data).encode()
 
     other = rewrite_zip(path, tmp_path / "recurrent.zip", recurrent)
-    with pytest.raises(AgentError, match=r"sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3.*QR-DQN and TQC"):
+    with pytest.raises(AgentError, match=r"sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3.*QR-DQN, TQC and TRPO"):
         load_black_box(other, AgentSpec(), None)
 
 

@@ -1,4 +1,4 @@
-"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; sb3-contrib's QR-DQN, TQC; MlpPolicy and CnnPolicy), rebuilt without unpickling.
+"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; sb3-contrib's QR-DQN, TQC, TRPO; MlpPolicy and CnnPolicy), rebuilt without unpickling.
 
 A zip holds `data` (JSON whose non-JSON values are base64 cloudpickle, each with readable fields beside it) and
 `policy.pth` (a state dict). pwconvert reads only the readable JSON fields and loads `policy.pth` with
@@ -6,6 +6,7 @@ A zip holds `data` (JSON whose non-JSON values are base64 cloudpickle, each with
 own module names, so its weights load strictly and its layers keep SB3's names (`action_net`, `actor.mu`):
 
     PPO, A2C   features -> mlp_extractor.policy_net -> action_net        (head: action_net)
+    TRPO       as PPO (sb3-contrib's TRPO trains stable-baselines3's own ActorCriticPolicy)
     DQN        q_net.features_extractor -> q_net.q_net[:-1] -> q_net.q_net[-1]
     SAC        actor.features_extractor -> actor.latent_pi -> actor.mu, then tanh and unscaling
     TD3        actor.features_extractor -> actor.mu[:-2] -> actor.mu[-2], then tanh and unscaling
@@ -48,7 +49,7 @@ FAMILIES = {
     "sb3_contrib.qrdqn.policies": "QR-DQN",
     "sb3_contrib.tqc.policies": "TQC",
 }
-SUPPORTED = "stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies and sb3-contrib's QR-DQN and TQC policies"
+SUPPORTED = "stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies and sb3-contrib's QR-DQN, TQC and TRPO policies"
 ACTIVATIONS = {"ReLU": nn.ReLU, "Tanh": nn.Tanh, "ELU": nn.ELU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU, "GELU": nn.GELU, "Sigmoid": nn.Sigmoid}
 DEFAULT_ACTIVATION = {"actor-critic (PPO/A2C)": nn.Tanh, "DQN": nn.ReLU, "SAC": nn.ReLU, "TD3": nn.ReLU, "QR-DQN": nn.ReLU, "TQC": nn.ReLU}
 NATURE_CNN = ((8, 4), (4, 2), (3, 1))  # (kernel, stride) of NatureCNN's three convolutions
