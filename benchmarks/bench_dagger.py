@@ -1,6 +1,6 @@
 """How much wrap's headline varies with the training seed: the default pipeline (first fit, then DAgger) at several.
 
-    python benchmarks/bench_dagger.py     # about 25 minutes on 2 cores; writes dagger.json and DAGGER.md
+    python benchmarks/bench_dagger.py [CASE ...]   # default: every case; dqn and ppo under 10 minutes each on 2 cores, dqn-4 about 25
 
 bench_fidelity.py runs DAgger at one training seed. Its outcome on a value-based agent moves from run to run
 (which round is kept, how often the kept wrapper ends in a state the agent never visits), so one run cannot say
@@ -13,12 +13,19 @@ Thirty episodes cannot check a 5% reward bound on an agent whose returns spread 
 moves by more than that from one 30 seeds to the next. So both also run LONG_RUN episodes (the 30 are its first),
 and the bound is checked there too, with the wrapper's return minus the black box's paired by seed
 (Trajectories.return_difference) and its standard error.
+
+Case `dqn-4` is the DQN with three more `confident` prototypes per action beside its manifest's one: a wrapper with
+one prototype per action fits this agent's choices on only part of its own training states, and the case measures
+what four times the heads buy. The cases measured replace their entries in dagger.json; DAGGER.md is rewritten
+from it.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+import tempfile
 from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -27,12 +34,17 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from bench_fidelity import EPISODES, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
-from common import example_data, machine  # noqa: E402
+from common import EXAMPLES, example_data, machine  # noqa: E402
 
 SEEDS = 5
 LONG_RUN = 300
 """Episodes of the long run, from wrap's first evaluation seed: its first EPISODES are the evaluation's."""
-CASES = {"LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip"), "LunarLander-v3, PPO (SB3)": ("lunarlander", "agent.zip")}
+CASES = {
+    # key: (title, example, agent file, prototypes added per action)
+    "dqn": ("LunarLander-v3, DQN (SB3)", "lunarlander_dqn", "agent.zip", 0),
+    "dqn-4": ("LunarLander-v3, DQN (SB3), 4 prototypes per action", "lunarlander_dqn", "agent.zip", 3),
+    "ppo": ("LunarLander-v3, PPO (SB3)", "lunarlander", "agent.zip", 0),
+}
 REWARD_BOUND = 0.05
 """The issue's bound: the wrapper's mean reward within 5% of the black box's."""
 
@@ -46,6 +58,7 @@ def _seed(data, seed: int, black_box) -> dict:
                     agent_values=data.agent_values)
     driven = long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data.manifest)
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
+            "training": rounds.trained.fidelity["train"],
             "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
             "on_policy": _scored(data, _first(driven, EPISODES), _first(black_box, EPISODES)), "long_run": _scored(data, driven, black_box)}
 
@@ -79,21 +92,40 @@ def _scored(data, visited, black_box) -> dict:
     return {**score, "reward": visited.return_stats(), "reward_difference": visited.return_difference(black_box)}
 
 
-def run() -> dict:
-    results: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "episodes": EPISODES,
-                     "long_run": LONG_RUN, "cases": {}}
+def run(keys: list[str]) -> dict:
+    """The named cases' per-seed rows, each case with the time and machine it was measured on (over_seeds sums them up)."""
+    cases = {}
     _warm_up()
-    for name, (example, agent) in CASES.items():
-        data = example_data(example, agent)
+    for key in keys:
+        title, example, agent, added = CASES[key]
+        with tempfile.TemporaryDirectory() as folder:
+            data = example_data(example, agent, manifest_path=_with_prototypes(example, added, Path(folder)))
         base = data.manifest.training.seed
         black_box = long_run(lambda obs: data.black_box.act(obs, data.actions), data.manifest)
         rows = []
         for k in range(SEEDS):
-            print(f"{name}, training seed {base + k} ...", flush=True)
+            print(f"{title}, training seed {base + k} ...", flush=True)
             rows.append(_seed(data, base + k, black_box))
-        results["cases"][name] = over_seeds({"black_box_reward": _first(black_box, EPISODES).return_stats(),
-                                             "black_box_long_run": black_box.return_stats(), "seeds": rows})
-    return results
+        cases[title] = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(),
+                        "prototypes": len(data.prototype_latents), "black_box_reward": _first(black_box, EPISODES).return_stats(),
+                        "black_box_long_run": black_box.return_stats(), "seeds": rows}
+    return cases
+
+
+def _with_prototypes(example: str, added: int, folder: Path) -> Path:
+    """The example's manifest, with `added` more `confident` prototypes per action written into `folder`."""
+    import yaml
+
+    path = EXAMPLES / example / "manifest.yaml"
+    if not added:
+        return path
+    manifest = yaml.safe_load(path.read_text())
+    for action in manifest["actions"]:
+        action["prototypes"] += [{"name": f"{action['name']}, clear example {k + 1}", "weight": 1.0, "state": {"select": "confident"}}
+                                 for k in range(added)]
+    written = folder / "manifest.yaml"
+    written.write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return written
 
 
 def over_seeds(case: dict) -> dict:
@@ -103,7 +135,8 @@ def over_seeds(case: dict) -> dict:
               "long_run_within_bound": within_bound(s["long_run"]["reward"], case["black_box_long_run"])} for s in case["seeds"]]
     figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds],
                "long_run_reward": [s["long_run"]["reward"]["mean"] for s in seeds],
-               "long_run_difference": [s["long_run"]["reward_difference"]["mean"] for s in seeds]}
+               "long_run_difference": [s["long_run"]["reward_difference"]["mean"] for s in seeds], "seconds": [s["seconds"] for s in seeds],
+               "training": [s["training"] for s in seeds]}
     if "near_tie" in seeds[0]["on_policy"]:
         figures["near_tie"] = [s["on_policy"]["near_tie"] for s in seeds]
     spread = {key: seed_spread(values, mean="mean") for key, values in figures.items()}
@@ -121,11 +154,10 @@ def _difference(stats: dict | None) -> str:
 
 
 def report(r: dict) -> str:
-    m = r["machine"]
     lines = [
         "# DAgger over training seeds: how much one wrap's headline varies",
         "",
-        f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}. Rerun with `python benchmarks/bench_dagger.py`. "
+        "Rerun with `python benchmarks/bench_dagger.py [CASE ...]`; the cases: " + "; ".join(f"`{key}`, {title}" for key, (title, *_) in CASES.items()) + ". "
         f"Per training seed: the default first fit and DAgger rounds on the same collected data, split and prototypes; the kept wrapper "
         f"then drives the {r['episodes']} evaluation episodes, beside the black box on the same seeds, and goes on to {r['long_run']} "
         f"episodes in all (the black box too). A reward meets the bound when it is at least {100 * (1 - REWARD_BOUND):.0f}% of the black "
@@ -134,38 +166,50 @@ def report(r: dict) -> str:
     ]
     for name, c in r["cases"].items():
         value_based = "near_tie" in c["seeds"][0]["on_policy"]
+        m = c["machine"]
         lines += ["", f"## {name}", "",
+                  f"Measured {c['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}; {c['prototypes']} prototypes in all. "
                   f"Black box: reward {_reward(c['black_box_reward'])} over the {r['episodes']} evaluation episodes, "
                   f"{_reward(c['black_box_long_run'])} over {r['long_run']}.", "",
-                  f"| training seed | kept round of rounds run | held-out accuracy | on-policy accuracy | within 1% of best value | reward ({r['episodes']}) "
+                  f"| training seed | kept round of rounds run | training / held-out accuracy | on-policy accuracy | within 1% of best value | reward ({r['episodes']}) "
                   f"| minus the black box | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in c["seeds"]:
             score, long = s["on_policy"], s["long_run"]
             tie = _pct(score["near_tie"]) if value_based else "-"
-            lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
+            lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['training'])} / {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
                          f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {'yes' if s['within_bound'] else 'no'} | "
                          f"{_reward(long['reward'])} | {_difference(long['reward_difference'])} | {'yes' if s['long_run_within_bound'] else 'no'} | "
                          f"{s['seconds']:.1f} s |")
         spread = c["over_seeds"]
         number = lambda v: f"{v:.1f}"  # noqa: E731
-        summary = [f"on-policy accuracy {_summary(spread['on_policy'], _pct)}"]
+        summary = [f"training accuracy {_summary(spread['training'], _pct)}", f"on-policy accuracy {_summary(spread['on_policy'], _pct)}"]
         if value_based:
             summary.append(f"within 1% of the best value {_summary(spread['near_tie'], _pct)}")
         summary += [f"reward over {r['episodes']} episodes {_summary(spread['reward'], number)}, within 5% at {spread['within_bound']} of "
                     f"{spread['count']} seeds",
                     f"reward over {r['long_run']} episodes {_summary(spread['long_run_reward'], number)} (minus the black box "
-                    f"{_summary(spread['long_run_difference'], number)}), within 5% at {spread['long_run_within_bound']} of {spread['count']} seeds"]
+                    f"{_summary(spread['long_run_difference'], number)}), within 5% at {spread['long_run_within_bound']} of {spread['count']} seeds",
+                    f"training time {_summary(spread['seconds'], number)} s"]
         lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min to max): {'; '.join(summary)}."]
     lines.append("")
     return "\n".join(lines)
 
 
 def main() -> None:
-    results = run()
-    (HERE / "dagger.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "DAGGER.md").write_text(report(results))
-    print(f"wrote {HERE / 'dagger.json'} and {HERE / 'DAGGER.md'}")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("cases", nargs="*", metavar="CASE", help=", ".join(CASES))
+    keys = parser.parse_args().cases or list(CASES)
+    if unknown := [key for key in keys if key not in CASES]:
+        parser.error(f"unknown case {', '.join(unknown)}; the cases are {', '.join(CASES)}")
+    path = HERE / "dagger.json"
+    order = [title for title, *_ in CASES.values()]
+    for key in keys:  # each case is written as soon as it is measured
+        cases = {**(json.loads(path.read_text())["cases"] if path.exists() else {}), **run([key])}
+        results = {"episodes": EPISODES, "long_run": LONG_RUN, "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
+        path.write_text(json.dumps(results, indent=2) + "\n")
+        (HERE / "DAGGER.md").write_text(report(results))
+        print(f"wrote {path} and {HERE / 'DAGGER.md'}", flush=True)
 
 
 if __name__ == "__main__":

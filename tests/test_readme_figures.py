@@ -51,6 +51,7 @@ TABLES = "benchmarks/reproduce/results/{}.json"
 CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
 LUNAR_PPO = "cases/LunarLander-v3, PPO (SB3)"
 LUNAR_DQN = "cases/LunarLander-v3, DQN (SB3)"
+LUNAR_DQN4 = "cases/LunarLander-v3, DQN (SB3), 4 prototypes per action"
 DUELING = "cases/CartPole-v1, dueling Q-net via agent.latent (TorchScript)"
 CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
 INIT = "wraps/init's manifest (1 prototype per action)"
@@ -345,6 +346,22 @@ FIGURES: list[Figure] = [
       J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
+    F("More prototypes give the heads room to follow the DQN (DAGGER.md's `dqn-4` case: three more `select: confident` prototypes per "
+      "action beside the manifest's one, {} in all). Over the same {} seeds the kept wrappers agree with the agent on {:.1%} ± {:.1%} of "
+      "their own training states, against {:.1%} ± {:.1%} with one prototype per action, and on {:.1%} ± {:.1%} of the states they visit "
+      "({:.1%} within {:.0%} of the best Q-value). They score {:.1f} ± {:.1f} on the 30 evaluation episodes, within 5% at {} of the {} seeds, "
+      "and {:.1f} ± {:.1f} over {} (minus the black box, paired by seed, {:.1f} ± {:.1f}), for {:.0f} s of training per seed on average "
+      "against {:.0f} s. The value-based bars are still missed: exact agreement is under 95%, and the 30-episode bound holds at only some seeds.",
+      J(DAGGER, f"{LUNAR_DQN4}/prototypes"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/count"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/training/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/training/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN}/over_seeds/training/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/training/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/on_policy/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/reward/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/within_bound"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/count"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/standard_error"), J(DAGGER, "long_run"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/standard_error"),
+      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/seconds/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/seconds/mean")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
       "With three more prototypes per action (seeded random states) the same wrap reaches {:.2%} and {:.1f}.",
       J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
