@@ -92,24 +92,21 @@ def _scored(data, visited, black_box) -> dict:
     return {**score, "reward": visited.return_stats(), "reward_difference": visited.return_difference(black_box)}
 
 
-def run(keys: list[str]) -> dict:
-    """The named cases' per-seed rows, each case with the time and machine it was measured on (over_seeds sums them up)."""
-    cases = {}
+def run(key: str) -> dict:
+    """A case's per-seed rows, with the time and machine it was measured on (over_seeds sums them up)."""
+    title, example, agent, added = CASES[key]
     _warm_up()
-    for key in keys:
-        title, example, agent, added = CASES[key]
-        with tempfile.TemporaryDirectory() as folder:
-            data = example_data(example, agent, manifest_path=_with_prototypes(example, added, Path(folder)))
-        base = data.manifest.training.seed
-        black_box = long_run(lambda obs: data.black_box.act(obs, data.actions), data.manifest)
-        rows = []
-        for k in range(SEEDS):
-            print(f"{title}, training seed {base + k} ...", flush=True)
-            rows.append(_seed(data, base + k, black_box))
-        cases[title] = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(),
-                        "prototypes": len(data.prototype_latents), "black_box_reward": _first(black_box, EPISODES).return_stats(),
-                        "black_box_long_run": black_box.return_stats(), "seeds": rows}
-    return cases
+    with tempfile.TemporaryDirectory() as folder:
+        data = example_data(example, agent, manifest_path=_with_prototypes(example, added, Path(folder)))
+    base = data.manifest.training.seed
+    black_box = long_run(lambda obs: data.black_box.act(obs, data.actions), data.manifest)
+    rows = []
+    for k in range(SEEDS):
+        print(f"{title}, training seed {base + k} ...", flush=True)
+        rows.append(_seed(data, base + k, black_box))
+    return {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(),
+            "prototypes": len(data.prototype_latents), "black_box_reward": _first(black_box, EPISODES).return_stats(),
+            "black_box_long_run": black_box.return_stats(), "seeds": rows}
 
 
 def _with_prototypes(example: str, added: int, folder: Path) -> Path:
@@ -205,7 +202,7 @@ def main() -> None:
     path = HERE / "dagger.json"
     order = [title for title, *_ in CASES.values()]
     for key in keys:  # each case is written as soon as it is measured
-        cases = {**(json.loads(path.read_text())["cases"] if path.exists() else {}), **run([key])}
+        cases = {**(json.loads(path.read_text())["cases"] if path.exists() else {}), CASES[key][0]: run(key)}
         results = {"episodes": EPISODES, "long_run": LONG_RUN, "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
         path.write_text(json.dumps(results, indent=2) + "\n")
         (HERE / "DAGGER.md").write_text(report(results))

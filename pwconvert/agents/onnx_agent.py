@@ -63,8 +63,8 @@ def load_onnx(request: LoadRequest) -> BlackBox:
     outputs = [o.name for o in model.graph.output]
     if spec.output is not None and not 0 <= spec.output < len(outputs):
         raise AgentError(f"{path}: agent.output is {spec.output}, but the graph has {len(outputs)} output{'s' if len(outputs) > 1 else ''} ({', '.join(outputs)}). Use an index in 0..{len(outputs) - 1}.")
+    probe = np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32)
     if spec.output is None and len(outputs) > 1:
-        probe = np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32)
         try:
             shapes = ", ".join(f"{k}: {name} {tuple(value.shape)}" for k, (name, value) in enumerate(zip(outputs, session.run(outputs, {"obs": probe}))))
         except Exception:  # noqa: BLE001 - the batch check below says what is wrong with the graph
@@ -81,6 +81,6 @@ def load_onnx(request: LoadRequest) -> BlackBox:
         except Exception as exc:  # noqa: BLE001 - e.g. a batch size fixed inside the graph
             raise AgentError(f"{path}: the graph fails on a batch of {len(obs)} observations ({exc}). Export it with a dynamic batch axis.") from exc
 
-    reference(np.zeros((2, *(observation.shape if observation else [d or 1 for d in dims])), np.float32))
+    reference(probe)
     split = split_agent(model, spec.head, spec.latent, path, spec.output)
     return BlackBox("onnx", path, sha256_file(path), split, reference, details={"opset": str(OPSET)})
