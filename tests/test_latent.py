@@ -4,6 +4,7 @@ split at a named layer, wrapped from a manifest alone, and imitated by their act
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from typer.testing import CliRunner
 from pwconvert.agents import load_black_box, load_or_suggest
 from pwconvert.cli.app import app
 from pwconvert.errors import AgentError, NoLinearHead
-from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.manifest import AgentSpec, EnvSpec, load_manifest
 from pwconvert.pipeline.collect import random_policy, run_episodes
 from pwconvert.pipeline.envs import make_env, spaces_of
 from pwconvert.runtime import Bundle
@@ -140,3 +141,27 @@ def test_inspect_and_init_use_the_suggested_latent(dueling_script: Path, tmp_pat
     written = tmp_path / "starter.yaml"
     assert runner.invoke(app, ["init", str(dueling_script), "--env", "CartPole-v1", "-o", str(written)]).exit_code == 0
     assert "latent: features" in written.read_text()
+    assert all(len(action.prototypes) == 1 for action in load_manifest(written).actions)  # not known to be a Q-network
+
+
+def test_init_q_values_marks_a_custom_q_network_and_gives_it_several_prototypes_per_action(dueling_script: Path, tmp_path: Path) -> None:
+    from pwconvert.manifest.starter import VALUE_BASED_PROTOTYPES
+
+    written = tmp_path / "starter.yaml"
+    made = runner.invoke(app, ["init", str(dueling_script), "--env", "CartPole-v1", "--q-values", "-o", str(written)])
+    assert made.exit_code == 0, made.output
+    manifest = load_manifest(written)
+    assert manifest.agent.q_values is True and manifest.agent.latent == "features"
+    for action in manifest.actions:
+        names = [p.name for p in action.prototypes]
+        assert len(names) == VALUE_BASED_PROTOTYPES == len(set(names))
+        assert all(p.state.kind == "select" and p.state.selector == "confident" for p in action.prototypes)
+
+    proposed = tmp_path / "proposed.yaml"
+    made = runner.invoke(app, ["init", str(dueling_script), "--env", "CartPole-v1", "--q-values", "--propose", "2", "-o", str(proposed)])
+    assert made.exit_code == 0, made.output
+    listed = [int(row) for row in re.findall(r"#\d state: \{index: (\d+)\}", proposed.read_text())]
+    assert len(listed) == 2 * len(manifest.actions)
+    for k, action in enumerate(load_manifest(proposed).actions):
+        assert [p.state.index for p in action.prototypes[:2]] == listed[2 * k:2 * k + 2]  # candidates #1 and #2, in order
+        assert [p.state.selector for p in action.prototypes[2:]] == ["confident"] * (VALUE_BASED_PROTOTYPES - 2)

@@ -47,3 +47,16 @@ def test_propose_writes_pinned_distinct_candidates_and_their_sheet(tmp_path: Pat
     for i in range(4):
         for j in range(i):
             assert data.episode[rows[i]] != data.episode[rows[j]] or abs(int(data.step[rows[i]]) - int(data.step[rows[j]])) >= scores.MIN_STEP_GAP
+
+
+
+def test_an_sb3_dqn_gets_several_prototypes_per_action(sb3_zoo, tmp_path: Path) -> None:
+    from pwconvert.manifest.starter import VALUE_BASED_PROTOTYPES
+
+    zoo = sb3_zoo("dqn")
+    made = runner.invoke(app, ["init", str(zoo.path), "--env", zoo.env_id, "-o", str(tmp_path / "m.yaml")])
+    assert made.exit_code == 0, made.output
+    manifest = load_manifest(tmp_path / "m.yaml")
+    assert manifest.agent.q_values is None  # known from the zip, not written
+    for action in manifest.actions:
+        assert [p.state.selector for p in action.prototypes] == ["confident"] * VALUE_BASED_PROTOTYPES

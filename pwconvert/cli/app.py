@@ -276,15 +276,16 @@ def init(
     agent_output: Annotated[int | None, typer.Option("--output-index", min=0, help="For a forward returning a tuple: the element the action comes from (agent.output).")] = None,
     propose: Annotated[int, typer.Option("--propose", min=0, metavar="K", help="Collect data and propose K pinned candidate states per action, drawn in a candidate sheet (-o's name with .candidates.png, else candidates.png).")] = 0,
     vecnormalize: Annotated[Path | None, typer.Option(help="stable-baselines3 VecNormalize.save() file the agent was trained with (pass it to wrap too).")] = None,
+    q_values: Annotated[bool | None, typer.Option("--q-values/--no-q-values", help="The agent's outputs are action values (a custom Q-network; SB3 DQN and QR-DQN zips say so themselves): writes agent.q_values.")] = None,
 ) -> None:
-    """Write a starter manifest: actions named from the environment, one prototype per action (or +/- per dimension)."""
+    """Write a starter manifest: actions named from the environment, prototypes per action (or +/- per dimension)."""
     from pwconvert.manifest.starter import starter_manifest
 
     kwargs = _json_object(factory_kwargs, "--factory-kwargs")
     base_dir = output.resolve().parent if output is not None else None
     sheet = output.with_suffix(".candidates.png") if output is not None else Path("candidates.png")
     text = _run(lambda: starter_manifest(agent, env, trust_checkpoint, factory=factory, factory_kwargs=kwargs, base_dir=base_dir, output=agent_output,
-                                         propose=propose, sheet=sheet, vecnormalize=vecnormalize))
+                                         propose=propose, sheet=sheet, vecnormalize=vecnormalize, q_values=q_values))
     if output is None:
         sys.stdout.write(text)  # verbatim: a console would wrap long lines
         return

@@ -1,7 +1,8 @@
 """`pwconvert init`: a starter manifest that `wrap` accepts as it is, for a person to rename and refine.
 
-Discrete actions get one `confident` prototype each (a typical, sure, distinct state: what people read best); each
-continuous action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
+Discrete actions get `confident` prototypes (typical, sure, distinct states: what people read best): one each, or
+VALUE_BASED_PROTOTYPES each for a value-based agent, whose near-tied action values one prototype per action fits on
+only part of its own states (benchmarks/bench_dagger.py, case dqn-4); each continuous action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
 bound), with the matching signs in W'. Action and feature names come from the environment where it has them
 (`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
 """
@@ -31,6 +32,8 @@ KNOWN = {
     "BipedalWalker": (["hip 1", "knee 1", "hip 2", "knee 2"], []),
     "CarRacing": (["steering", "gas", "brake"], []),
 }
+VALUE_BASED_PROTOTYPES = 4
+"""Prototypes per action that init writes for an agent whose outputs are action values."""
 
 
 def _names(env: object, env_id: str, count: int, features: int) -> tuple[list[str], list[str]]:
@@ -45,16 +48,17 @@ def _names(env: object, env_id: str, count: int, features: int) -> tuple[list[st
 
 
 def _proposed(parsed, black_box, count: int, sheet: Path, entries: list[dict]) -> str:
-    """Pin each action's best candidate as its prototype; the header lines listing every candidate to swap in."""
+    """Pin each action's best candidates as its prototypes, in order; the header lines listing every candidate to swap in."""
     from pwconvert.manifest.propose import candidate_sheet, propose
 
     proposal = propose(parsed, black_box, count)
     candidate_sheet(parsed, proposal).save(sheet)
-    lines = [f"# Candidate prototypes, drawn in {sheet} with their scores: each prototype below is candidate #1; to use\n"
-             "# another, copy its state and sha256 over (the sha256 pins the state: a wrap on other data fails instead of\n"
+    lines = [f"# Candidate prototypes, drawn in {sheet} with their scores: an action's prototypes below are its first candidates\n"
+             "# (#1, #2, ...); to use another, copy its state and sha256 over (the sha256 pins the state: a wrap on other data fails instead of\n"
              "# quietly showing another state under your name).\n"]
     for entry, per in zip(entries, proposal.candidates):
-        entry["prototypes"][0].update(state={"index": per[0].row}, sha256=per[0].sha256)
+        for prototype, candidate in zip(entry["prototypes"], per):
+            prototype.update(state={"index": candidate.row}, sha256=candidate.sha256)
         lines.append(f"#   {entry['name']}:\n")
         lines += [f"#     #{k + 1} state: {c.state()}, sha256: {c.sha256}\n#        {c.summary()}\n" for k, c in enumerate(per)]
     return "".join(lines)
@@ -78,24 +82,28 @@ def _unique(names: list[str]) -> list[str]:
 def starter_manifest(
     agent: Path, env_id: str, trust: bool = False, kwargs: dict | None = None, factory: str | None = None, factory_kwargs: dict | None = None,
     base_dir: Path | None = None, output: int | None = None, propose: int = 0, sheet: Path | None = None, vecnormalize: Path | None = None,
+    q_values: bool | None = None,
 ) -> str:
     """The YAML text of a manifest for `agent` in `env_id`, checked against the schema and the agent.
 
     A state dict needs `factory` ('package.module:function', looked up in `base_dir`, else the current directory,
-    where the manifest should then be written) and, if it takes any, `factory_kwargs`. With `propose` K, the data is
+    where the manifest should then be written) and, if it takes any, `factory_kwargs`. `q_values` says the agent's
+    outputs are action values (written as agent.q_values; SB3 DQN and QR-DQN zips say so themselves). With `propose` K, the data is
     collected and K pinned candidates per action are drawn into `sheet` (manifest.propose) and listed in the header.
     """
     env_spec = EnvSpec(env_id, kwargs or {})
     env = make_env(env_spec)
     observation, space = spaces_of(env, env_spec)
-    spec = AgentSpec(factory=factory, factory_kwargs=factory_kwargs or None, base_dir=base_dir or Path.cwd(), output=output)
+    spec = AgentSpec(factory=factory, factory_kwargs=factory_kwargs or None, base_dir=base_dir or Path.cwd(), output=output, q_values=q_values)
     black_box, suggested = load_or_suggest(agent, spec, observation, trust, vecnormalize=vecnormalize)
     actions, labels = _names(env, env_id, space.size, int(np.prod(observation.shape)) if len(observation.shape) == 1 else -1)
     env.close()
     entries = []
+    per_action = VALUE_BASED_PROTOTYPES if space.discrete and black_box.q_values else 1
     if space.discrete:
         for name in _unique(actions):
-            entries.append({"name": name, "prototypes": [{"name": f"typical '{name}' state", "weight": 1.0, "state": {"select": "confident"}}]})
+            names = _unique([f"typical '{name}' state"] * per_action)
+            entries.append({"name": name, "prototypes": [{"name": n, "weight": 1.0, "state": {"select": "confident"}} for n in names]})
     else:
         squashed = black_box.squash == "tanh" or (np.all(space.low == -1) and np.all(space.high == 1))
         rest = np.clip(np.zeros(space.size), space.low, space.high)  # the other dimensions stay neutral
@@ -116,7 +124,7 @@ def starter_manifest(
         "name": default_name(env_id),
         "agent": {
             "format": black_box.format, **({"head": black_box.head.name} if black_box.head is not None else {"latent": suggested or black_box.split.latent}),
-            **({"output": output} if output is not None else {}),
+            **({"output": output} if output is not None else {}), **({"q_values": q_values} if q_values is not None else {}),
             **({"factory": factory} if factory else {}), **({"factory_kwargs": factory_kwargs} if factory_kwargs else {}),
         },
         "env": {"id": env_id, **({"kwargs": kwargs} if kwargs else {}), **({"observation_labels": labels} if labels else {})},
@@ -136,6 +144,9 @@ def starter_manifest(
         + ("# The agent has BatchNorm layers: set agent.batchnorm to running (eval mode) or per_state (each state normalised\n"
            "# by its own statistics, as a module left in train mode at batch size 1); `pwconvert inspect --env` compares them.\n"
            if black_box.other_batchnorm is not None else "")
+        + (f"# The agent's outputs are action values, often near-tied: each action gets {VALUE_BASED_PROTOTYPES} prototypes, so that the wrapper\n"
+           "# can follow its choices closely. `confident` may pick look-alike states for one action; `init --propose "
+           f"{VALUE_BASED_PROTOTYPES}`\n# pins distinct ones.\n" if per_action > 1 else "")
         + "# Rename the actions and prototypes to what the prototype pictures show (wrap writes them into the bundle),\n"
         "# and choose prototype states deliberately: {index: N}, {file: state.npy}, {ideal: [...]}, {select: confident}\n"
         "# (the default: typical, sure and distinct states), {select: class_mean} (the paper's choice).\n"
