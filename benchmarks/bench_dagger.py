@@ -16,8 +16,8 @@ and the bound is checked there too, with the wrapper's return minus the black bo
 
 Case `dqn-4` is the DQN with three more `confident` prototypes per action beside its manifest's one: a wrapper with
 one prototype per action fits this agent's choices on only part of its own training states, and the case measures
-what four times the heads buy. The cases measured replace their entries in dagger.json; DAGGER.md is rewritten
-from it.
+what four times the heads buy (`pwconvert init` writes four per action for a value-based agent). The cases measured
+replace their entries in dagger.json; DAGGER.md is rewritten from it.
 """
 
 from __future__ import annotations

@@ -7,11 +7,10 @@ Each SB3 agent is trained with the RL Baselines3 Zoo's CartPole-v1 settings for 
 checkpoint kept, looked at every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
 q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
 `agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default, and
-again with the paper's `class_mean` prototypes in place of init's `confident` ones (fidelity before and after, and
-the black box's confidence at each prototype as bundle.json records it, with wrap's warnings). For the DQN a third
-wrap gives each action three more prototypes (seeded random states) beside init's one: the wrapper's capacity, not
-its training, is what one prototype per action limits on that agent. The agents measured replace their entries in
-unseen.json; UNSEEN.md is rewritten from it.
+again with one prototype per action, chosen as the paper does (`class_mean`): fidelity with each, and the black box's
+confidence at each prototype as bundle.json records it, with wrap's warnings. init gives a value-based agent several
+`confident` prototypes per action, so for those a third wrap keeps only init's first one per action: what the others
+buy. The agents measured replace their entries in unseen.json; UNSEEN.md is rewritten from it.
 """
 
 from __future__ import annotations
@@ -37,15 +36,15 @@ OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000,
               "target_update_interval": 10, "train_freq": 256, "gradient_steps": 128, "exploration_fraction": 0.16,
               "exploration_final_eps": 0.04}
 AGENTS = {
-    # name: (package, algorithm, constructor options, environments, training steps, extra prototypes per action)
-    "dqn": ("stable_baselines3", "DQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 80_000, 3),
-    "a2c": ("stable_baselines3", "A2C", {"ent_coef": 0.0}, 8, 500_000, 0),
-    "qrdqn": ("sb3_contrib", "QRDQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256], "n_quantiles": 10}}, 1, 80_000, 0),
+    # name: (package, algorithm, constructor options, environments, training steps)
+    "dqn": ("stable_baselines3", "DQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 80_000),
+    "a2c": ("stable_baselines3", "A2C", {"ent_coef": 0.0}, 8, 500_000),
+    "qrdqn": ("sb3_contrib", "QRDQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256], "n_quantiles": 10}}, 1, 80_000),
 }
 DERIVED = {"dueling": "dqn"}
 """Agents rebuilt from a trained one (same function, another architecture and format)."""
-AGENT_KEYS = {"dueling": {"q_values": True}}
-"""Added to init's `agent:` keys, as README tells the user of a custom Q-network (SB3 zips say it themselves)."""
+Q_NETWORKS = {"dueling"}
+"""Given to init with --q-values, as README tells the user of a custom Q-network (SB3 zips say it themselves)."""
 
 
 def greedy(model) -> float:
@@ -73,7 +72,7 @@ def train(name: str, out: Path) -> float:
     from stable_baselines3.common.env_util import make_vec_env
 
     torch.set_num_threads(1)
-    package, algorithm, options, envs, steps, _ = AGENTS[name]
+    package, algorithm, options, envs, steps = AGENTS[name]
     out.parent.mkdir(parents=True, exist_ok=True)
 
     class KeepBest(BaseCallback):
@@ -146,22 +145,22 @@ def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) 
     return trained[name]
 
 
-def with_selector(manifest: dict, selector: str) -> dict:
-    """A copy of `manifest` with every prototype chosen by `selector`."""
+def first_only(manifest: dict, selector: str | None = None) -> dict:
+    """A copy of `manifest` with each action's first prototype only, chosen by `selector` if given."""
     out = copy.deepcopy(manifest)
     for action in out["actions"]:
-        for proto in action["prototypes"]:
-            proto["state"] = {"select": selector}
+        action["prototypes"] = action["prototypes"][:1]
+        if selector is not None:
+            action["prototypes"][0]["state"] = {"select": selector}
     return out
 
 
-def describe(name: str) -> tuple[str, int, int]:
-    """(what the agent is, its training steps, extra prototypes per action)."""
+def describe(name: str) -> tuple[str, int]:
+    """(what the agent is, its training steps)."""
     if name in DERIVED:
-        _, steps, _ = describe(DERIVED[name])
-        return f"{DERIVED[name]}'s Q-function as a dueling TorchScript net", steps, 0
-    package, algorithm, _, _, steps, extra = AGENTS[name]
-    return f"{package}.{algorithm}", steps, extra
+        return f"{DERIVED[name]}'s Q-function as a dueling TorchScript net", describe(DERIVED[name])[1]
+    package, algorithm, _, _, steps = AGENTS[name]
+    return f"{package}.{algorithm}", steps
 
 
 def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> dict:
@@ -170,21 +169,18 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     from pwconvert.manifest.starter import starter_manifest
     from pwconvert.pipeline.wrap import wrap
 
-    what, steps, extra = describe(name)
+    what, steps = describe(name)
     result: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "algorithm": what,
                     "training_steps": steps, "wraps": {}}
     agent, result["agent_greedy_return"] = agent_file(name, folder, trained)
     work = folder / name
     work.mkdir()
-    starter = yaml.safe_load(starter_manifest(agent, ENV))
-    if name in AGENT_KEYS:
-        starter["agent"] = {**starter.get("agent", {}), **AGENT_KEYS[name]}
-    manifests = {"init's manifest (1 prototype per action)": starter, "init's manifest with select: class_mean": with_selector(starter, "class_mean")}
-    if extra:
-        more = copy.deepcopy(starter)
-        for action in more["actions"]:
-            action["prototypes"] += [{"name": f"{action['name']}, random state {k}", "weight": 1.0, "state": {"select": "random"}} for k in range(extra)]
-        manifests[f"{1 + extra} prototypes per action"] = more
+    starter = yaml.safe_load(starter_manifest(agent, ENV, q_values=True if name in Q_NETWORKS else None))
+    per_action = len(starter["actions"][0]["prototypes"])
+    manifests = {f"init's manifest ({per_action} prototype{'s' if per_action > 1 else ''} per action)": starter,
+                 "1 prototype per action, select: class_mean": first_only(starter, "class_mean")}
+    if per_action > 1:
+        manifests["init's first prototype per action only"] = first_only(starter)
     for label, manifest in manifests.items():
         path = work / "manifest.yaml"
         path.write_text(yaml.safe_dump(manifest, sort_keys=False))
@@ -205,7 +201,8 @@ def report(r: dict) -> str:
         "",
         "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
         "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
-        "prototypes), again with the paper's `class_mean` ones, and the DQN also with three more prototypes per action. "
+        "prototypes, several per action for value-based agents), again with one `class_mean` prototype per action (the paper's choice), "
+        "and each value-based agent also with init's first prototype per action only. "
         "Confidence percentile: the share of visited states where the black box chose the prototype's action whose "
         "confidence (probability; value margin for value-based agents) is at or below the prototype's. Warnings: the "
         "distinct texts wrap printed about prototypes (near-identical states, neighbouring steps, an unsure or "

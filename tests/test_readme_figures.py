@@ -54,11 +54,12 @@ LUNAR_DQN = "cases/LunarLander-v3, DQN (SB3)"
 LUNAR_DQN4 = "cases/LunarLander-v3, DQN (SB3), 4 prototypes per action"
 DUELING = "cases/CartPole-v1, dueling Q-net via agent.latent (TorchScript)"
 CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
-INIT = "wraps/init's manifest (1 prototype per action)"
+INIT = "wraps/init's manifest (4 prototypes per action)"
+"""init's wrap of a value-based agent; ONE keeps its first prototype per action only."""
+ONE = "wraps/init's first prototype per action only"
+CLASS_MEAN = "wraps/1 prototype per action, select: class_mean"
 DQN_INIT = f"agents/dqn/{INIT}"
-DQN_FOUR = "agents/dqn/wraps/4 prototypes per action"
-CLASS_MEAN = "wraps/init's manifest with select: class_mean"
-A2C_INIT = f"agents/a2c/{INIT}"
+A2C_INIT = "agents/a2c/wraps/init's manifest (1 prototype per action)"
 QRDQN_INIT = f"agents/qrdqn/{INIT}"
 DUELING_INIT = f"agents/dueling/{INIT}"
 
@@ -362,24 +363,25 @@ FIGURES: list[Figure] = [
       J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/standard_error"), J(DAGGER, "long_run"),
       J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/standard_error"),
       J(DAGGER, f"{LUNAR_DQN4}/over_seeds/seconds/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/seconds/mean")),
-    F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}. "
-      "With three more prototypes per action (seeded random states) the same wrap reaches {:.2%} and {:.1f}.",
+    F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}; "
+      "with init's first prototype per action only, {:.2%} and {:.1f}.",
       J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
       Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(UNSEEN, f"{DQN_INIT}/evaluation/pwnet/mean"),
       J(UNSEEN, f"{DQN_INIT}/evaluation/black_box/mean"),
-      J(UNSEEN, f"{DQN_FOUR}/fidelity/on_policy"), J(UNSEEN, f"{DQN_FOUR}/evaluation/pwnet/mean")),
-    F("An SB3 A2C: {:.2%}, and {:.1f} against {:.1f}. An sb3-contrib QR-DQN: {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
+      J(UNSEEN, f"agents/dqn/{ONE}/fidelity/on_policy"), J(UNSEEN, f"agents/dqn/{ONE}/evaluation/pwnet/mean")),
+    F("An SB3 A2C: {:.2%}, and {:.1f} against {:.1f}. An sb3-contrib QR-DQN: {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}; "
+      "with one prototype per action, {:.2%}.",
       J(UNSEEN, f"{A2C_INIT}/fidelity/on_policy"), J(UNSEEN, f"{A2C_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{A2C_INIT}/evaluation/black_box/mean"),
       J(UNSEEN, f"{QRDQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{QRDQN_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
-      J(UNSEEN, f"{QRDQN_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{QRDQN_INIT}/evaluation/black_box/mean")),
-    F("as for any custom Q-network): {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}.",
+      J(UNSEEN, f"{QRDQN_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{QRDQN_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"agents/qrdqn/{ONE}/fidelity/on_policy")),
+    F("which writes `agent.q_values: true`): {:.2%} ({:.2%} within {:.0%}), and {:.1f} against {:.1f}; with one prototype per action, {:.2%}.",
       J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DUELING_INIT}/fidelity/on_policy_near_tie"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
-      J(UNSEEN, f"{DUELING_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{DUELING_INIT}/evaluation/black_box/mean")),
+      J(UNSEEN, f"{DUELING_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{DUELING_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"agents/dueling/{ONE}/fidelity/on_policy")),
     F("the value-based agents agree exactly less often (DQN {:.2%}, QR-DQN {:.2%}, the dueling net {:.2%}; the A2C {:.2%} against {:.2%}) at the same near-tie "
       "agreement, and the black box's confidence at their least sure prototype ranks {:.1%}, {:.1%} and {:.1%} of the way up its visited states, "
       "against {:.1%}, {:.1%} and {:.1%} with `confident`.",
       *(J(UNSEEN, f"agents/{a}/{CLASS_MEAN}/fidelity/on_policy") for a in ("dqn", "qrdqn", "dueling", "a2c")), J(UNSEEN, f"{A2C_INIT}/fidelity/on_policy"),
-      *(least_confidence(f"agents/{a}/{wraps}") for wraps in (CLASS_MEAN, INIT) for a in ("dqn", "qrdqn", "dueling"))),
+      *(least_confidence(f"agents/{a}/{wraps}") for wraps in (CLASS_MEAN, ONE) for a in ("dqn", "qrdqn", "dueling"))),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),

@@ -2,8 +2,9 @@
 
 Discrete actions get `confident` prototypes (typical, sure, distinct states: what people read best): one each, or
 VALUE_BASED_PROTOTYPES each for a value-based agent, whose near-tied action values one prototype per action fits on
-only part of its own states (benchmarks/bench_dagger.py, case dqn-4); each continuous action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its lower
-bound), with the matching signs in W'. Action and feature names come from the environment where it has them
+only part of its own states (benchmarks/bench_dagger.py, case dqn-4). Each continuous action dimension gets a +1
+and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its
+lower bound), with the matching signs in W'. Action and feature names come from the environment where it has them
 (`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
 """
 
