@@ -49,7 +49,6 @@ def test_propose_writes_pinned_distinct_candidates_and_their_sheet(tmp_path: Pat
             assert data.episode[rows[i]] != data.episode[rows[j]] or abs(int(data.step[rows[i]]) - int(data.step[rows[j]])) >= scores.MIN_STEP_GAP
 
 
-
 def test_an_sb3_dqn_gets_several_prototypes_per_action(sb3_zoo, tmp_path: Path) -> None:
     from pwconvert.manifest.starter import VALUE_BASED_PROTOTYPES
 
