@@ -54,9 +54,9 @@ def _proposed(parsed, black_box, count: int, sheet: Path, entries: list[dict]) -
 
     proposal = propose(parsed, black_box, count)
     candidate_sheet(parsed, proposal).save(sheet)
-    lines = [f"# Candidate prototypes, drawn in {sheet} with their scores: an action's prototypes below are its first candidates\n"
-             "# (#1, #2, ...); to use another, copy its state and sha256 over (the sha256 pins the state: a wrap on other data fails instead of\n"
-             "# quietly showing another state under your name).\n"]
+    lines = [f"# Candidate prototypes, drawn in {sheet} with their scores: an action's prototypes below are its first\n"
+             "# candidates (#1, #2, ...); to use another, copy its state and sha256 over (the sha256 pins the state: a wrap on\n"
+             "# other data fails instead of quietly showing another state under your name).\n"]
     for entry, per in zip(entries, proposal.candidates):
         for prototype, candidate in zip(entry["prototypes"], per):
             prototype.update(state={"index": candidate.row}, sha256=candidate.sha256)
