@@ -62,6 +62,32 @@ def test_an_added_file_fails(bundle_copy: Path) -> None:
     assert "extra.onnx: not listed in bundle.json" in _failed(bundle_copy)["sha256"]
 
 
+@pytest.mark.parametrize(("size", "own", "passes"), [
+    (52.0, 11.29, True),  # a wrapped LunarLander DQN's largest prototype: float32 error of h - p, slope 1/eps
+    (1.0, 11.29, False),  # the same gap on a unit-size prototype is more than float32 error
+    (52.0, 5.0, False),  # a prototype that does not come from its state
+])
+def test_prototype_states_allows_float32_error_that_grows_with_the_prototype(tmp_path: Path, size: float, own: float, passes: bool) -> None:
+    from types import SimpleNamespace
+
+    from safetensors.numpy import save_file
+
+    from pwconvert.pipeline.validate import _prototypes
+    from pwconvert.runtime.integrity import WEIGHTS
+
+    eps = 1e-5
+    target = float(np.log(1 / eps))
+    for name in ("a.npy", "b.npy"):
+        np.save(tmp_path / name, np.zeros(3, np.float32))
+    prototypes = np.zeros((2, 50), np.float32)
+    prototypes[:, 0] = [1.0, size]
+    save_file({"prototypes": prototypes}, str(tmp_path / WEIGHTS))
+    meta = {"observation_space": {"shape": [3]}, "prototypes": [{"state": "a.npy"}, {"state": "b.npy"}], "model": {"similarity_eps": eps}}
+    ctx = SimpleNamespace(path=tmp_path, meta=meta, run=lambda states: {"similarities": np.array([[target, 0.0], [0.0, own]])})
+    passed, measured, _ = _prototypes(ctx)
+    assert passed == passes, measured
+
+
 def test_altered_weights_in_the_graph_are_caught_even_after_rehashing(bundle_copy: Path) -> None:
     model = onnx.load(str(bundle_copy / "model.onnx"))
     tensor = next(t for t in model.graph.initializer if t.name == "pwnet/w2")  # the second layers of the heads

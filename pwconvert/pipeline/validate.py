@@ -223,14 +223,27 @@ def _test_vectors_json(ctx: _Context) -> Outcome:
 
 
 def _prototypes(ctx: _Context) -> Outcome:
+    """Each prototype's own state through the graph: its similarity to its prototype is log(1/eps), up to float32.
+
+    At d^2 = 0 the similarity's slope is 1/eps, so the float32 error of h - p, which grows with the prototype's
+    size, moves it by far more than SELF_SIMILARITY_TOL on a large prototype: the tolerance adds that term, as the
+    export check's does (tolerances.similarity_tolerance). A prototype that does not come from its state is
+    still caught: its similarity falls by whole units, not by float32 error."""
+    from safetensors.numpy import load_file
+
     meta = ctx.meta
     shape = tuple(meta["observation_space"]["shape"])
     states = np.stack([np.load(ctx.path / p["state"], allow_pickle=False).astype(np.float32).reshape(shape) for p in meta["prototypes"]])
     sims = ctx.run(states)["similarities"]
     own = sims[np.arange(len(states)), np.arange(len(states))]
-    target = math.log(1.0 / meta["model"]["similarity_eps"])
-    gap = float(np.max(np.abs(own - target)))
-    return (gap <= SELF_SIMILARITY_TOL, f"{len(states)} prototypes: own similarity within {gap:.2g} of log(1/eps) = {target:.4f}", f"{SELF_SIMILARITY_TOL:g}")
+    eps = meta["model"]["similarity_eps"]
+    target = math.log(1.0 / eps)
+    prototypes = load_file(str(ctx.path / WEIGHTS))["prototypes"].astype(np.float64)
+    tolerance = similarity_tolerance(np.full((1, len(prototypes)), target), prototypes, eps, 0.0, SELF_SIMILARITY_TOL)[0]  # at d^2 = 0
+    gap = np.abs(own - target)
+    used = float(np.max(gap / tolerance))
+    return (used <= 1.0, f"{len(states)} prototypes: own similarity within {float(np.max(gap)):.2g} of log(1/eps) = {target:.4f} "
+            f"({100 * used:.0f}% of tolerance)", f"{SELF_SIMILARITY_TOL:g}, float32-aware")
 
 
 def _weights(ctx: _Context) -> Outcome:
