@@ -58,7 +58,7 @@ def _cases(folder: Path) -> dict[str, tuple[str, str, Path | None, Path | None]]
     return {
         "CartPole-v1, PPO (TorchScript)": ("cartpole", "agent.pt", None, None),
         "LunarLander-v3, PPO (SB3)": ("lunarlander", "agent.zip", None, None),
-        "LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip", None, None),
+        "LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip", EXAMPLES / "lunarlander_dqn" / "manifest_paper.yaml", None),
         "CartPole-v1, dueling Q-net via agent.latent (TorchScript)": ("cartpole", "", folder / "dueling.yaml", dueling),
     }
 

@@ -31,6 +31,9 @@ from common import EXAMPLES, machine  # noqa: E402
 
 SELECTORS = ("class_mean", "confident")
 DEFAULT = {"cartpole": "agent.pt", "lunarlander": "agent.zip", "lunarlander_dqn": "agent.zip"}
+MANIFESTS = {"lunarlander_dqn": "manifest_paper.yaml"}
+"""An example's manifest where it is not manifest.yaml: the DQN's own has four prototypes per action, where
+`class_mean` would take four neighbouring states, so the selectors are compared at the paper's one per action."""
 
 
 def _with_selector(manifest, selector: str):
@@ -104,7 +107,7 @@ def _example(name: str, agent: str, seeds: int) -> dict:
     from pwconvert.pipeline.select import select_prototypes
     from pwconvert.pipeline.train import split_rows
 
-    manifest = load_manifest(EXAMPLES / name / "manifest.yaml")
+    manifest = load_manifest(EXAMPLES / name / MANIFESTS.get(name, "manifest.yaml"))
     observation, space = spaces_of(make_env(manifest.env), manifest.env)
     black_box = load_black_box(EXAMPLES / name / agent, manifest.agent, observation)
     actions = black_box.action_map(space)

@@ -23,7 +23,8 @@ DQN = ROOT / "examples" / "lunarlander_dqn"
 
 
 def _manifest(path: Path, **training: object) -> Path:
-    data = yaml.safe_load((DQN / "manifest.yaml").read_text())
+    """The DQN's paper-setup manifest (one prototype per action: a first fit that DAgger has room to improve on), small."""
+    data = yaml.safe_load((DQN / "manifest_paper.yaml").read_text())
     data["data"] = {"episodes": 6, "seed": 0}
     data["training"] = {"prototype_size": 16, "seed": 0, **training}
     data["evaluation"] = {"episodes": 0}

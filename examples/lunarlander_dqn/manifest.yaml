@@ -1,7 +1,9 @@
 # pwconvert manifest for the bundled stable-baselines3 DQN LunarLander-v3 agent (examples/lunarlander_dqn/agent.zip).
 # A value-based agent: its four Q-values are often near-tied, so the wrapper's fidelity is reported both as exact
 # agreement and as the share of states where the black box values the wrapper's action within 1% of its best.
-# One prototype per action, the real state nearest the mean latent of the states where the agent chose it.
+# Four prototypes per action, as `pwconvert init` writes for a value-based agent: the heads need that room to
+# follow its choices. `select: confident` picks typical states where the agent is sure, away from other actions'
+# prototypes; manifest_paper.yaml is the paper's setup (one `class_mean` prototype per action).
 pwconvert: 1
 name: lunarlander-dqn
 agent:
@@ -16,16 +18,28 @@ data:
 actions:
   - name: do nothing
     prototypes:
-      - {name: typical 'do nothing' state, weight: 1.0, state: {select: class_mean}}
+      - {name: typical 'do nothing' state, weight: 1.0, state: {select: confident}}
+      - {name: typical 'do nothing' state 2, weight: 1.0, state: {select: confident}}
+      - {name: typical 'do nothing' state 3, weight: 1.0, state: {select: confident}}
+      - {name: typical 'do nothing' state 4, weight: 1.0, state: {select: confident}}
   - name: fire left engine
     prototypes:
-      - {name: typical 'fire left engine' state, weight: 1.0, state: {select: class_mean}}
+      - {name: typical 'fire left engine' state, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire left engine' state 2, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire left engine' state 3, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire left engine' state 4, weight: 1.0, state: {select: confident}}
   - name: fire main engine
     prototypes:
-      - {name: typical 'fire main engine' state, weight: 1.0, state: {select: class_mean}}
+      - {name: typical 'fire main engine' state, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire main engine' state 2, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire main engine' state 3, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire main engine' state 4, weight: 1.0, state: {select: confident}}
   - name: fire right engine
     prototypes:
-      - {name: typical 'fire right engine' state, weight: 1.0, state: {select: class_mean}}
+      - {name: typical 'fire right engine' state, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire right engine' state 2, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire right engine' state 3, weight: 1.0, state: {select: confident}}
+      - {name: typical 'fire right engine' state 4, weight: 1.0, state: {select: confident}}
 training:
   prototype_size: 50
   seed: 0
