@@ -1,6 +1,7 @@
 """How much wrap's headline varies with the training seed: the default pipeline (first fit, then DAgger) at several.
 
-    python benchmarks/bench_dagger.py [CASE ...]   # default: every case; dqn and ppo under 10 minutes each on 2 cores, dqn-4 about 25
+    python benchmarks/bench_dagger.py [CASE ...]   # default: every case; dqn-paper and ppo under 10 minutes each on 2 cores, dqn about 20
+    python benchmarks/bench_dagger.py --rewrite    # measure nothing: rewrite the summaries and DAGGER.md from dagger.json
 
 bench_fidelity.py runs DAgger at one training seed. Its outcome on a value-based agent moves from run to run
 (which round is kept, how often the kept wrapper ends in a state the agent never visits), so one run cannot say
@@ -14,10 +15,11 @@ moves by more than that from one 30 seeds to the next. So both also run LONG_RUN
 and the bound is checked there too, with the wrapper's return minus the black box's paired by seed
 (Trajectories.return_difference) and its standard error.
 
-Case `dqn-4` is the DQN with three more `confident` prototypes per action beside its manifest's one: a wrapper with
-one prototype per action fits this agent's choices on only part of its own training states, and the case measures
-what four times the heads buy (`pwconvert init` writes four per action for a value-based agent). The cases measured
-replace their entries in dagger.json; DAGGER.md is rewritten from it.
+The DQN is measured with its example's manifest (four `confident` prototypes per action, as `pwconvert init` writes
+for a value-based agent) and with manifest_paper.yaml (the paper's one `class_mean` prototype per action, the setup
+bench_fidelity compares with the authors' loop): a wrapper with one prototype per action fits this agent's choices
+on only part of its own training states. The cases measured replace their entries in dagger.json; DAGGER.md is
+rewritten from it.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -40,13 +41,19 @@ SEEDS = 5
 LONG_RUN = 300
 """Episodes of the long run, from wrap's first evaluation seed: its first EPISODES are the evaluation's."""
 CASES = {
-    # key: (title, example, agent file, prototypes added per action)
-    "dqn": ("LunarLander-v3, DQN (SB3)", "lunarlander_dqn", "agent.zip", 0),
-    "dqn-4": ("LunarLander-v3, DQN (SB3), 4 prototypes per action", "lunarlander_dqn", "agent.zip", 3),
-    "ppo": ("LunarLander-v3, PPO (SB3)", "lunarlander", "agent.zip", 0),
+    # key: (title, example, agent file, manifest file in the example's folder)
+    "dqn": ("LunarLander-v3, DQN (SB3), the example's manifest: 4 prototypes per action", "lunarlander_dqn", "agent.zip", "manifest.yaml"),
+    "dqn-paper": ("LunarLander-v3, DQN (SB3), manifest_paper.yaml: 1 class_mean prototype per action", "lunarlander_dqn", "agent.zip",
+                  "manifest_paper.yaml"),
+    "ppo": ("LunarLander-v3, PPO (SB3)", "lunarlander", "agent.zip", "manifest.yaml"),
 }
 REWARD_BOUND = 0.05
 """The issue's bound: the wrapper's mean reward within 5% of the black box's."""
+POLICY_BAR = 0.99
+"""The issue's on-policy agreement bar for a policy agent (PPO, A2C)."""
+VALUE_BAR = (0.95, 0.97, 0.75)
+"""The issue's bar for a value-based agent: exact on-policy agreement at least the first, or agreement within 1% of
+the best action value at least the second with exact agreement at least the third."""
 
 
 def _seed(data, seed: int, black_box) -> dict:
@@ -94,10 +101,9 @@ def _scored(data, visited, black_box) -> dict:
 
 def run(key: str) -> dict:
     """A case's per-seed rows, with the time and machine it was measured on (over_seeds sums them up)."""
-    title, example, agent, added = CASES[key]
+    title, example, agent, manifest = CASES[key]
     _warm_up()
-    with tempfile.TemporaryDirectory() as folder:
-        data = example_data(example, agent, manifest_path=_with_prototypes(example, added, Path(folder)))
+    data = example_data(example, agent, manifest_path=EXAMPLES / example / manifest)
     base = data.manifest.training.seed
     black_box = long_run(lambda obs: data.black_box.act(obs, data.actions), data.manifest)
     rows = []
@@ -109,27 +115,24 @@ def run(key: str) -> dict:
             "black_box_long_run": black_box.return_stats(), "seeds": rows}
 
 
-def _with_prototypes(example: str, added: int, folder: Path) -> Path:
-    """The example's manifest, with `added` more `confident` prototypes per action written into `folder`."""
-    import yaml
-
-    path = EXAMPLES / example / "manifest.yaml"
-    if not added:
-        return path
-    manifest = yaml.safe_load(path.read_text())
-    for action in manifest["actions"]:
-        action["prototypes"] += [{"name": f"{action['name']}, clear example {k + 1}", "weight": 1.0, "state": {"select": "confident"}}
-                                 for k in range(added)]
-    written = folder / "manifest.yaml"
-    written.write_text(yaml.safe_dump(manifest, sort_keys=False))
-    return written
+def meets_agreement_bar(score: dict) -> bool:
+    """Whether an on-policy score (fidelity.on_policy's) meets the issue's agreement bar: POLICY_BAR, or VALUE_BAR
+    where the score has agreement up to near-ties."""
+    if "near_tie" not in score:
+        return score["value"] >= POLICY_BAR
+    exact, near_tie, with_exact = VALUE_BAR
+    return score["value"] >= exact or (score["near_tie"] >= near_tie and score["value"] >= with_exact)
 
 
 def over_seeds(case: dict) -> dict:
     """`case` with, per seed, whether its reward meets the bound (over the evaluation's episodes and over the long
-    run), and the spread over seeds of each headline figure."""
-    seeds = [{**s, "within_bound": within_bound(s["on_policy"]["reward"], case["black_box_reward"]),
-              "long_run_within_bound": within_bound(s["long_run"]["reward"], case["black_box_long_run"])} for s in case["seeds"]]
+    run) and whether it meets the issue's whole bar (agreement and the evaluation's reward), and the spread over seeds
+    of each headline figure."""
+    seeds = []
+    for s in case["seeds"]:
+        bound = within_bound(s["on_policy"]["reward"], case["black_box_reward"])
+        seeds.append({**s, "within_bound": bound, "long_run_within_bound": within_bound(s["long_run"]["reward"], case["black_box_long_run"]),
+                      "meets_bar": bound and meets_agreement_bar(s["on_policy"])})
     figures = {"on_policy": [s["on_policy"]["value"] for s in seeds], "reward": [s["on_policy"]["reward"]["mean"] for s in seeds],
                "long_run_reward": [s["long_run"]["reward"]["mean"] for s in seeds],
                "long_run_difference": [s["long_run"]["reward_difference"]["mean"] for s in seeds], "seconds": [s["seconds"] for s in seeds],
@@ -138,7 +141,8 @@ def over_seeds(case: dict) -> dict:
         figures["near_tie"] = [s["on_policy"]["near_tie"] for s in seeds]
     spread = {key: seed_spread(values, mean="mean") for key, values in figures.items()}
     return {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds),
-                                                   "long_run_within_bound": sum(s["long_run_within_bound"] for s in seeds), **spread}}
+                                                   "long_run_within_bound": sum(s["long_run_within_bound"] for s in seeds),
+                                                   "meets_bar": sum(s["meets_bar"] for s in seeds), **spread}}
 
 
 def _summary(spread: dict[str, float], show) -> str:
@@ -159,7 +163,10 @@ def report(r: dict) -> str:
         f"then drives the {r['episodes']} evaluation episodes, beside the black box on the same seeds, and goes on to {r['long_run']} "
         f"episodes in all (the black box too). A reward meets the bound when it is at least {100 * (1 - REWARD_BOUND):.0f}% of the black "
         f"box's mean over the same episodes. Rewards are means with their standard errors; \"minus the black box\" is the wrapper's return "
-        "less the black box's, paired by seed, with the standard error of that paired mean.",
+        "less the black box's, paired by seed, with the standard error of that paired mean. \"The bar\" is the issue's: on-policy "
+        f"agreement at least {POLICY_BAR:.0%} for a policy agent; for a value-based one at least {VALUE_BAR[0]:.0%}, or at least "
+        f"{VALUE_BAR[1]:.0%} within 1% of the best action value with exact agreement at least {VALUE_BAR[2]:.0%}; and the reward over the "
+        f"{r['episodes']} evaluation episodes within the bound.",
     ]
     for name, c in r["cases"].items():
         value_based = "near_tie" in c["seeds"][0]["on_policy"]
@@ -169,15 +176,15 @@ def report(r: dict) -> str:
                   f"Black box: reward {_reward(c['black_box_reward'])} over the {r['episodes']} evaluation episodes, "
                   f"{_reward(c['black_box_long_run'])} over {r['long_run']}.", "",
                   f"| training seed | kept round of rounds run | training / held-out accuracy | on-policy accuracy | within 1% of best value | reward ({r['episodes']}) "
-                  f"| minus the black box | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f"| minus the black box | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time | meets the bar |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in c["seeds"]:
             score, long = s["on_policy"], s["long_run"]
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['training'])} / {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
                          f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {'yes' if s['within_bound'] else 'no'} | "
                          f"{_reward(long['reward'])} | {_difference(long['reward_difference'])} | {'yes' if s['long_run_within_bound'] else 'no'} | "
-                         f"{s['seconds']:.1f} s |")
+                         f"{s['seconds']:.1f} s | {'yes' if s['meets_bar'] else 'no'} |")
         spread = c["over_seeds"]
         number = lambda v: f"{v:.1f}"  # noqa: E731
         summary = [f"training accuracy {_summary(spread['training'], _pct)}", f"on-policy accuracy {_summary(spread['on_policy'], _pct)}"]
@@ -187,7 +194,7 @@ def report(r: dict) -> str:
                     f"{spread['count']} seeds",
                     f"reward over {r['long_run']} episodes {_summary(spread['long_run_reward'], number)} (minus the black box "
                     f"{_summary(spread['long_run_difference'], number)}), within 5% at {spread['long_run_within_bound']} of {spread['count']} seeds",
-                    f"training time {_summary(spread['seconds'], number)} s"]
+                    f"training time {_summary(spread['seconds'], number)} s", f"the bar met at {spread['meets_bar']} of {spread['count']} seeds"]
         lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min to max): {'; '.join(summary)}."]
     lines.append("")
     return "\n".join(lines)
@@ -196,14 +203,19 @@ def report(r: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("cases", nargs="*", metavar="CASE", help=", ".join(CASES))
-    keys = parser.parse_args().cases or list(CASES)
+    parser.add_argument("--rewrite", action="store_true", help="measure nothing: rewrite dagger.json's summaries and DAGGER.md from its stored seeds")
+    args = parser.parse_args()
+    keys = [] if args.rewrite else args.cases or list(CASES)
     if unknown := [key for key in keys if key not in CASES]:
         parser.error(f"unknown case {', '.join(unknown)}; the cases are {', '.join(CASES)}")
     path = HERE / "dagger.json"
     order = [title for title, *_ in CASES.values()]
-    for key in keys:  # each case is written as soon as it is measured
-        cases = {**(json.loads(path.read_text())["cases"] if path.exists() else {}), CASES[key][0]: run(key)}
-        results = {"episodes": EPISODES, "long_run": LONG_RUN, "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
+    for key in keys or [None]:  # each case is written as soon as it is measured
+        cases = json.loads(path.read_text())["cases"] if path.exists() else {}
+        if key is not None:
+            cases[CASES[key][0]] = run(key)
+        results = {"episodes": EPISODES, "long_run": LONG_RUN, "policy_bar": POLICY_BAR, "value_bar": dict(zip(("exact", "near_tie", "with_exact"), VALUE_BAR)),
+                   "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
         path.write_text(json.dumps(results, indent=2) + "\n")
         (HERE / "DAGGER.md").write_text(report(results))
         print(f"wrote {path} and {HERE / 'DAGGER.md'}", flush=True)
