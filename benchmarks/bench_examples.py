@@ -57,6 +57,13 @@ def _fidelity(metric: str, value: float) -> str:
     return f"{100 * value:.2f}%" if metric == "accuracy" else f"{value:.2g}"
 
 
+def _near_tie(score: dict) -> str:
+    """A value-based agent's agreement up to near-ties, beside its exact agreement."""
+    if "near_tie" not in score:
+        return ""
+    return f"; {100 * score['near_tie']:.2f}% within {100 * score['near_tie_margin']:g}% of the best action value"
+
+
 def report_md(results: dict) -> str:
     lines = [
         "# The examples, wrapped",
@@ -73,7 +80,7 @@ def report_md(results: dict) -> str:
         e = r["evaluation"]
         lines.append(
             f"| {name} | {r['measured']}, {r['machine']['cores']} cores | {r['metric']} | {_fidelity(r['metric'], r['fidelity']['test'])} | "
-            f"{_fidelity(r['metric'], e['on_policy']['value'])} ({e['on_policy']['states']} states) | "
+            f"{_fidelity(r['metric'], e['on_policy']['value'])} ({e['on_policy']['states']} states{_near_tie(e['on_policy'])}) | "
             f"{e['pwnet']['mean']:.1f} ± {e['pwnet']['se']:.1f} ({e['black_box']['mean']:.1f} ± {e['black_box']['se']:.1f}; {e['episodes']} episodes) | "
             f"{r['wall_seconds']:.0f} s | {r['peak_rss_mb_process']:.0f} MB | {' / '.join(f'{x:.1f}' for x in r.get('load_average', ())) or '-'} |"
         )

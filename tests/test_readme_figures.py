@@ -51,7 +51,9 @@ TABLES = "benchmarks/reproduce/results/{}.json"
 CARTPOLE_PPO = "cases/CartPole-v1, PPO (TorchScript)"
 LUNAR_PPO = "cases/LunarLander-v3, PPO (SB3)"
 LUNAR_DQN = "cases/LunarLander-v3, DQN (SB3)"
-LUNAR_DQN4 = "cases/LunarLander-v3, DQN (SB3), 4 prototypes per action"
+DQN_PAPER = "cases/LunarLander-v3, DQN (SB3), manifest_paper.yaml: 1 class_mean prototype per action"
+"""bench_dagger's DQN cases: the paper's setup, and the example's own manifest (DQN_EXAMPLE)."""
+DQN_EXAMPLE = "cases/LunarLander-v3, DQN (SB3), the example's manifest: 4 prototypes per action"
 DUELING = "cases/CartPole-v1, dueling Q-net via agent.latent (TorchScript)"
 CNN = "inference/CarRacing-v3 (CnnPolicy (NatureCNN), untrained)"
 INIT = "wraps/init's manifest (4 prototypes per action)"
@@ -177,6 +179,16 @@ def Rounds(rounds: Value, places: int = 1) -> Calc:  # noqa: N802
     return Calc(lambda rs: " -> ".join(f"{100 * r['value']:.{places}f}%" for r in rs), (rounds,))
 
 
+def below(value: Value, bound: Value) -> Calc:
+    """`value`, where README says it is under `bound`; otherwise a text no placeholder prints, so the passage fails."""
+    return Calc(lambda v, b: v if v < b else f"{v} (not under {b})", (value, bound))
+
+
+def only_if(value: Value, condition: Value) -> Calc:
+    """`value`, where README states `condition` of it; otherwise a text no placeholder prints, so the passage fails."""
+    return Calc(lambda v, ok: v if ok else f"{v} (the condition README states is false)", (value, condition))
+
+
 def least_confidence(wrap: str) -> Calc:
     """The black box's confidence percentile at a wrap's least sure prototype (bench_unseen records each one's)."""
     return Calc(lambda protos: min(p["confidence_percentile"] for p in protos), (J(UNSEEN, f"{wrap}/prototypes"),))
@@ -284,11 +296,12 @@ FIGURES: list[Figure] = [
       J(RESULTS, "wrap/lunarlander/evaluation/pwnet/mean"), J(RESULTS, "wrap/lunarlander/evaluation/black_box/mean"),
       J(RESULTS, "wrap/lunarlander/evaluation/episodes")),
     F("stable-baselines3 DQN `MlpPolicy` zip ({:.1f} MB; 256x256 Q-network)", Size("examples/lunarlander_dqn/agent.zip", "MB")),
-    F("| on-policy accuracy {:.1%}, {:.1%} within {:.0%} of the best Q-value, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds; "
-      "[benchmarks/FIDELITY.md](benchmarks/FIDELITY.md)) |",
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie"),
-      J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
-      J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"), J(FIDELITY, "episodes")),
+    F("| on-policy accuracy {:.1%}, {:.1%} within {:.0%} of the best Q-value, reward {:.1f} against the black box's {:.1f} ({} episodes, same seeds); "
+      "{:.1f} min ([benchmarks/EXAMPLES.md](benchmarks/EXAMPLES.md)) |",
+      J(EXAMPLES, "lunarlander_dqn/evaluation/on_policy/value"), J(EXAMPLES, "lunarlander_dqn/evaluation/on_policy/near_tie"),
+      J(EXAMPLES, "lunarlander_dqn/evaluation/on_policy/near_tie_margin"), J(EXAMPLES, "lunarlander_dqn/evaluation/pwnet/mean"),
+      J(EXAMPLES, "lunarlander_dqn/evaluation/black_box/mean"), J(EXAMPLES, "lunarlander_dqn/evaluation/episodes"),
+      Minutes(J(EXAMPLES, "lunarlander_dqn/wall_seconds"))),
     F("TorchScript CNN on the raw 96x96 RGB frame ({:.1f} MB)", Size("examples/carracing/agent.pt", "MB")),
     F("the CNN alone is the black box (saved only if it scores at least {:.0%} of the driver's reward)",
       Code("examples/carracing/train_agent.py", r"np\.mean\(cnn_rewards\) < ([0-9.]+) \* np\.mean\(driver_rewards\)")),
@@ -327,42 +340,50 @@ FIGURES: list[Figure] = [
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean")),
     F("How a wrap of this agent ends varies with the training seed ([benchmarks/DAGGER.md](benchmarks/DAGGER.md), `python benchmarks/bench_dagger.py`): "
-      "over {} seeds the kept wrapper agrees with it on {:.1%} ± {:.1%} of the states it visits ({:.1%}-{:.1%}), {:.1%} within {:.0%} of the best "
+      "with the paper's setup, over {} seeds the kept wrapper agrees with it on {:.1%} ± {:.1%} of the states it visits ({:.1%}-{:.1%}), {:.1%} within {:.0%} of the best "
       "Q-value, and scores {:.1f} ± {:.1f} against the black box's {:.1f} on the 30 evaluation episodes, within 5% of it at {} of the {} seeds. "
       "Thirty episodes cannot settle a 5% bound on this agent: the black box's own mean is {:.1f} over its first 30 and {:.1f} over {}. Over "
       "those {} the kept wrappers score {:.1f} ± {:.1f}, within 5% at {} of the {} seeds, and a wrapper's return minus the black box's, "
       "paired by seed, is {:.1f} ± {:.1f} ({:.1f} to {:.1f}): a gap beyond its standard error, under 5% of the black box's mean. "
       "The LunarLander PPO agent's wrap barely moves: {:.2%} ± {:.2%} on-policy, {:.1f} ± {:.1f} against {:.1f}.",
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/min"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/on_policy/max"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/within_bound"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"),
-      J(DAGGER, f"{LUNAR_DQN}/black_box_reward/mean"), J(DAGGER, f"{LUNAR_DQN}/black_box_long_run/mean"), J(DAGGER, "long_run"), J(DAGGER, "long_run"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_reward/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_within_bound"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/count"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/min"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/long_run_difference/max"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/count"), J(DAGGER, f"{DQN_PAPER}/over_seeds/on_policy/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/on_policy/standard_error"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/on_policy/min"), J(DAGGER, f"{DQN_PAPER}/over_seeds/on_policy/max"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/reward/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/reward/standard_error"), J(DAGGER, f"{DQN_PAPER}/black_box_reward/mean"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/within_bound"), J(DAGGER, f"{DQN_PAPER}/over_seeds/count"),
+      J(DAGGER, f"{DQN_PAPER}/black_box_reward/mean"), J(DAGGER, f"{DQN_PAPER}/black_box_long_run/mean"), J(DAGGER, "long_run"), J(DAGGER, "long_run"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_reward/standard_error"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_within_bound"), J(DAGGER, f"{DQN_PAPER}/over_seeds/count"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_difference/standard_error"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_difference/min"), J(DAGGER, f"{DQN_PAPER}/over_seeds/long_run_difference/max"),
       J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/on_policy/standard_error"),
       J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_PPO}/over_seeds/reward/standard_error"), J(DAGGER, f"{LUNAR_PPO}/black_box_reward/mean")),
     F("The PPO agents are decisive and need little of this: {:.2%} (LunarLander) and {:.2%} (CartPole) on-policy agreement.",
       J(FIDELITY, f"{LUNAR_PPO}/pwconvert_dagger/on_policy/value"), J(FIDELITY, f"{CARTPOLE_PPO}/pwconvert_dagger/on_policy/value")),
-    F("More prototypes give the heads room to follow the DQN (DAGGER.md's `dqn-4` case: three more `select: confident` prototypes per "
-      "action beside the manifest's one, {} in all). Over the same {} seeds the kept wrappers agree with the agent on {:.1%} ± {:.1%} of "
-      "their own training states, against {:.1%} ± {:.1%} with one prototype per action, and on {:.1%} ± {:.1%} of the states they visit "
-      "({:.1%} within {:.0%} of the best Q-value). They score {:.1f} ± {:.1f} on the 30 evaluation episodes, within 5% at {} of the {} seeds, "
-      "and {:.1f} ± {:.1f} over {} (minus the black box, paired by seed, {:.1f} ± {:.1f}), for {:.0f} s of training per seed on average "
-      "against {:.0f} s. The value-based bars are still missed: exact agreement is under 95%, and the 30-episode bound holds at only some seeds.",
-      J(DAGGER, f"{LUNAR_DQN4}/prototypes"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/count"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/training/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/training/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN}/over_seeds/training/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/training/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/on_policy/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/on_policy/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/reward/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/reward/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/within_bound"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/count"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_reward/standard_error"), J(DAGGER, "long_run"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{LUNAR_DQN4}/over_seeds/long_run_difference/standard_error"),
-      J(DAGGER, f"{LUNAR_DQN4}/over_seeds/seconds/mean"), J(DAGGER, f"{LUNAR_DQN}/over_seeds/seconds/mean")),
+    F("The example's own manifest, four prototypes per action ({} in all), gives the heads room to follow the DQN. Over the same {} seeds "
+      "(DAGGER.md's `dqn` case) the kept wrappers agree with the agent on {:.1%} ± {:.1%} of their own training states, against {:.1%} ± {:.1%} "
+      "with the paper's setup, and on {:.1%} ± {:.1%} of the states they visit ({:.1%} within {:.0%} of the best Q-value). They score "
+      "{:.1f} ± {:.1f} on the {} evaluation episodes, within 5% at {} of the {} seeds, and {:.1f} ± {:.1f} over {} (minus the black box, paired "
+      "by seed, {:.1f} ± {:.1f}), for {:.0f} s of training per seed on average against {:.0f} s. The issue's bar for a value-based agent is at "
+      "least {:.0%} exact on-policy agreement, or at least {:.0%} within 1% of the best action value with at least {:.0%} exact, and the "
+      "30-episode reward within 5% of the black box's. Exact agreement stays under {:.0%} at every seed ({:.1%} at most); the alternative, "
+      "with the reward bound, holds at {} of the {} seeds, the default training seed {} among them ({:.1%} exact, {:.1%} within 1%, {:.1f} "
+      "against {:.1f}). DAGGER.md's table shows which bound each other seed misses.",
+      J(DAGGER, f"{DQN_EXAMPLE}/prototypes"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/standard_error"),
+      J(DAGGER, f"{DQN_PAPER}/over_seeds/training/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/training/standard_error"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/on_policy/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/on_policy/standard_error"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/near_tie/mean"), Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/reward/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/reward/standard_error"), J(DAGGER, "episodes"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/within_bound"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_reward/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_reward/standard_error"), J(DAGGER, "long_run"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_difference/standard_error"),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/seconds/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/seconds/mean"),
+      J(DAGGER, "value_bar/exact"), J(DAGGER, "value_bar/near_tie"), J(DAGGER, "value_bar/with_exact"),
+      J(DAGGER, "value_bar/exact"), below(J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/on_policy/max"), J(DAGGER, "value_bar/exact")),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/meets_bar"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
+      only_if(J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/seed"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/meets_bar")), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/value"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/near_tie"),
+      J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/reward/mean"), J(DAGGER, f"{DQN_EXAMPLE}/black_box_reward/mean")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}; "
       "with init's first prototype per action only, {:.2%} and {:.1f}.",
       J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
