@@ -50,3 +50,23 @@ def test_pendulum_continuous_example(tmp_path) -> None:
     reward, black_box = evaluation["pwnet"], evaluation["black_box"]
     assert abs(reward["mean"] - black_box["mean"]) <= max(black_box["se"], 0.02 * abs(black_box["mean"]))
     assert black_box["mean"] >= -200  # a competent black box
+
+
+# Four minutes: out of the default run. `python benchmarks/bench_examples.py lunarlander_dqn` wraps the example in
+# full and bench_dagger's `dqn` case measures it at five training seeds; test_dagger keeps DAgger in the default run.
+@pytest.mark.slow
+def test_lunarlander_dqn_example_meets_the_value_based_bar(tmp_path) -> None:
+    """Issue 13's bar for a value-based agent, at the manifest's own training seed: on-policy agreement >= 95%, or
+    >= 97% within 1% of the best Q-value with >= 75% exact; reward within 5% of the black box's over 30 episodes."""
+    from conftest import ROOT
+
+    from pwconvert.pipeline.wrap import wrap
+
+    folder = ROOT / "examples" / "lunarlander_dqn"
+    result = wrap(folder / "agent.zip", folder / "manifest.yaml", tmp_path)
+    evaluation = result.evaluation
+    score = evaluation["on_policy"]
+    assert evaluation["episodes"] == 30 and evaluation["black_box"]["mean"] >= 200  # a competent black box
+    assert score["value"] >= 0.95 or (score["near_tie"] >= 0.97 and score["value"] >= 0.75), score
+    assert evaluation["pwnet"]["mean"] >= evaluation["black_box"]["mean"] - 0.05 * abs(evaluation["black_box"]["mean"])
+    assert validate_bundle(result.bundle, agent=folder / "agent.zip", episodes=5).passed
