@@ -70,10 +70,7 @@ def test_an_added_file_fails(bundle_copy: Path) -> None:
 def test_prototype_states_allows_float32_error_that_grows_with_the_prototype(tmp_path: Path, size: float, own: float, passes: bool) -> None:
     from types import SimpleNamespace
 
-    from safetensors.numpy import save_file
-
     from pwconvert.pipeline.validate import _prototypes
-    from pwconvert.runtime.integrity import WEIGHTS
 
     eps = 1e-5
     target = float(np.log(1 / eps))
@@ -81,9 +78,9 @@ def test_prototype_states_allows_float32_error_that_grows_with_the_prototype(tmp
         np.save(tmp_path / name, np.zeros(3, np.float32))
     prototypes = np.zeros((2, 50), np.float32)
     prototypes[:, 0] = [1.0, size]
-    save_file({"prototypes": prototypes}, str(tmp_path / WEIGHTS))
     meta = {"observation_space": {"shape": [3]}, "prototypes": [{"state": "a.npy"}, {"state": "b.npy"}], "model": {"similarity_eps": eps}}
-    ctx = SimpleNamespace(path=tmp_path, meta=meta, run=lambda states: {"similarities": np.array([[target, 0.0], [0.0, own]])})
+    ctx = SimpleNamespace(path=tmp_path, meta=meta, vectors={"prototypes": prototypes},
+                          run=lambda states: {"similarities": np.array([[target, 0.0], [0.0, own]])})
     passed, measured, _ = _prototypes(ctx)
     assert passed == passes, measured
 

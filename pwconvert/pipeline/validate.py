@@ -227,10 +227,8 @@ def _prototypes(ctx: _Context) -> Outcome:
 
     At d^2 = 0 the similarity's slope is 1/eps, so the float32 error of h - p, which grows with the prototype's
     size, moves it by far more than SELF_SIMILARITY_TOL on a large prototype: the tolerance adds that term, as the
-    export check's does (tolerances.similarity_tolerance). A prototype that does not come from its state is
-    still caught: its similarity falls by whole units, not by float32 error."""
-    from safetensors.numpy import load_file
-
+    export check's does (tolerances.similarity_tolerance, on the prototypes the test vectors record). A prototype
+    that does not come from its state is still caught: its similarity falls by whole units, not by float32 error."""
     meta = ctx.meta
     shape = tuple(meta["observation_space"]["shape"])
     states = np.stack([np.load(ctx.path / p["state"], allow_pickle=False).astype(np.float32).reshape(shape) for p in meta["prototypes"]])
@@ -238,7 +236,7 @@ def _prototypes(ctx: _Context) -> Outcome:
     own = sims[np.arange(len(states)), np.arange(len(states))]
     eps = meta["model"]["similarity_eps"]
     target = math.log(1.0 / eps)
-    prototypes = load_file(str(ctx.path / WEIGHTS))["prototypes"].astype(np.float64)
+    prototypes = ctx.vectors["prototypes"].astype(np.float64)
     tolerance = similarity_tolerance(np.full((1, len(prototypes)), target), prototypes, eps, 0.0, SELF_SIMILARITY_TOL)[0]  # at d^2 = 0
     gap = np.abs(own - target)
     used = float(np.max(gap / tolerance))
