@@ -105,6 +105,23 @@ def test_prototypes_of_different_actions_are_far_apart_in_observation_space(tmp_
     assert scores.percentile(scores.margins(outputs[data.actions == 1], 1, False), scores.margins(outputs[[second.row]], 1, False))[0] >= 1 - CONFIDENT_SHARE
 
 
+def test_prototypes_of_different_actions_are_far_apart_in_latent_space_too(tmp_path: Path) -> None:
+    """Action 1's densest sure states are far from action 0's prototype in observation space but share its latent
+    (the agent's encoder sees them alike): wrap would call the pair near-identical, so another state is chosen."""
+    obs, latents, outputs = _random()
+    twins = np.arange(0, 400, 20)[:10] + 10
+    outputs[twins] = [[9.0, -9.0] if k % 2 == 0 else [-9.0, 9.0] for k in range(len(twins))]
+    latents[twins] = 0.0
+    obs[twins] = [[3.0] * 4 if k % 2 == 0 else [-3.0] * 4 for k in range(len(twins))]  # 12 apart: the observation rule passes
+    data = _trajectories(obs, latents, outputs)
+    chosen = select_prototypes(_manifest(tmp_path), data, np.arange(400), DISCRETE, OBS)
+    first, second = chosen
+    assert first.row in twins and second.row not in twins
+    far = scores.DISTINCT_SHARE * scores.typical_distance(data.extras["latents"], np.arange(400))
+    assert np.linalg.norm(latents[second.row] - latents[first.row]) >= far
+    assert [e["warnings"] for e in _clarity(data, chosen)] == [[], []]
+
+
 def test_value_based_agents_are_ranked_by_their_value_margin(tmp_path: Path) -> None:
     """With three actions, log-odds and value margin order states differently; q_values picks by the margin."""
     obs, latents, _ = _random(200)
@@ -162,6 +179,23 @@ def test_a_prototype_where_the_black_box_is_unsure_or_disagrees_is_warned_about(
     unsure, wrong = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 200)), data, np.arange(400), DISCRETE, OBS))
     assert unsure["confidence_percentile"] < scores.UNSURE_SHARE and "the black box is unsure there" in unsure["warnings"][0]
     assert "chooses action 0 there, not the action it stands for" in wrong["warnings"][0]
+
+
+def test_an_unsure_prototype_that_confident_chose_is_told_to_have_fewer_prototypes(tmp_path: Path) -> None:
+    """`confident` ends up on an unsure state only when the action's sure states are used up; advising
+    `{select: confident}` again would send the user in a circle."""
+    from pwconvert.pipeline.select import PrototypeChoice
+
+    obs, latents, outputs = _random()
+    outputs[10], outputs[11] = [0.01, 0.0], [-5.0, 5.0]
+    data = _trajectories(obs, latents, outputs)
+    specs = [spec for _, spec in _manifest(tmp_path).prototypes]
+    chosen = [PrototypeChoice(specs[0], 0, data.obs[10], 10), PrototypeChoice(specs[1], 1, data.obs[11], 11)]
+    text = _clarity(data, chosen)[0]["warnings"][0]
+    own = int(np.sum(data.actions == 0))
+    assert "the black box is unsure there" in text and f"only {own} of 400 collected states" in text and "fewer prototypes" in text
+    by_index = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 11)), data, np.arange(400), DISCRETE, OBS))[0]["warnings"][0]
+    assert "choose a surer state ({select: confident})" in by_index and "fewer prototypes" not in by_index
 
 
 def test_a_prototype_of_an_action_the_black_box_never_chose_says_so(tmp_path: Path) -> None:

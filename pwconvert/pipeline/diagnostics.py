@@ -99,9 +99,15 @@ def prototype_clarity(
         elif picks != proto.action:
             found[j]["warnings"].append(f"prototype '{proto.spec.name}': the black box itself chooses action {picks + start} there, not the action it stands for; choose a state where it is sure ({{select: confident}})")
         elif rank < scores.UNSURE_SHARE:
+            chosen_by_confident = proto.spec.state.kind == "select" and proto.spec.state.selector == "confident"
+            fix = (
+                f"{{select: confident}} found no surer state the earlier prototypes left free, as the black box chose this action in only "
+                f"{len(own)} of {len(data)} collected states: give the action fewer prototypes, or collect more data"
+                if chosen_by_confident else "choose a surer state ({select: confident})"
+            )
             found[j]["warnings"].append(
                 f"prototype '{proto.spec.name}': the black box is unsure there (its confidence is above only {100 * rank:.0f}% of the states where it "
-                "chose this action), so people will misread what the prototype stands for; choose a surer state ({select: confident})"
+                f"chose this action), so people will misread what the prototype stands for; {fix}"
             )
     for j in range(len(chosen)):
         for i in range(j):

@@ -19,7 +19,7 @@ MIN_STEP_GAP = 6
 """Two prototypes from one episode must be at least this many steps apart (within 5 steps they show one moment)."""
 DISTINCT_SHARE = 0.5
 """Prototypes of different actions must be at least this share of the median distance between random visited
-states apart in observation space."""
+states apart, in observation space and in latent space."""
 NEIGHBOURS = 10
 """Typicality: the mean latent distance to this many nearest states of the same action."""
 REFERENCE_STATES = 2000
@@ -107,7 +107,7 @@ def step_gaps(data: Trajectories, rows: np.ndarray, others: np.ndarray) -> np.nd
 
 
 def nearest_distance(states: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """For each state, its observation distance to the nearest of `others` (inf if there are none)."""
+    """For each state (an observation, or a latent), its distance to the nearest of `others` (inf if there are none)."""
     if len(others) == 0:
         return np.full(len(states), np.inf)
     a, b = flat(states), flat(others)

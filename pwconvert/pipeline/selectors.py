@@ -83,8 +83,9 @@ def confident(c: Candidates) -> int:
 
     Among the action's free training states in the top CONFIDENT_SHARE by the black box's margin, the densest in
     latent space (most like the action's other states) that is at least DISTINCT_SHARE of the typical distance
-    between visited states from every other action's prototype, and at least MIN_STEP_GAP steps from any prototype
-    of the same episode. Where no sure state is that far, the most distinct sure state is taken (wrap warns).
+    between visited states from every other action's prototype, in observation space and in latent space (the two
+    wrap's look-alike warning judges), and at least MIN_STEP_GAP steps from any prototype of the same episode.
+    Where no sure state is that far, the most distinct sure state is taken (wrap warns).
     """
     data, chose = c.data, c.data.actions - c.action_space.start
     own = c.rows[chose[c.rows] == c.action]
@@ -98,19 +99,30 @@ def confident(c: Candidates) -> int:
     own_train = c.train_rows[chose[c.train_rows] == c.action]
     threshold = np.quantile(margins(outputs[own_train], c.action, c.q_values), 1 - CONFIDENT_SHARE)
     sure = margins(outputs[own], c.action, c.q_values)
-    others = [p.state for p in c.chosen if p.action != c.action]
-    others_states = np.stack(others) if others else np.empty((0, *np.shape(data.obs[own[0]])), np.float32)
-    far = DISTINCT_SHARE * typical_distance(data.obs, c.train_rows, c.seed[0])
+    latents = data.extras["latents"]
+    others = [p for p in c.chosen if p.action != c.action]
+    others_obs = np.stack([p.state for p in others]) if others else np.empty((0, *np.shape(data.obs[own[0]])), np.float32)
+    others_rows = np.array([p.row for p in others if p.row is not None], np.int64)  # a state from a file has no latent yet
+    far_obs = DISTINCT_SHARE * typical_distance(data.obs, c.train_rows, c.seed[0])
+    far_latent = DISTINCT_SHARE * typical_distance(latents, c.train_rows, c.seed[0])
+
+    def apart(rows: np.ndarray) -> np.ndarray:
+        """Each row's distance to the nearest other action's prototype over the distance required, in the space where
+        that ratio is smaller: 1 or more is far enough in both."""
+        ratios = [nearest_distance(values[rows], others) / far if far > 0 else np.full(len(rows), np.inf)
+                  for values, others, far in ((data.obs, others_obs, far_obs), (latents, latents[others_rows], far_latent))]
+        return np.minimum(*ratios)
+
     confident_rows = own[sure >= threshold]
-    order = confident_rows[np.argsort(-typicality(data.extras["latents"], confident_rows, own_train, c.seed[0]), kind="stable")]
+    order = confident_rows[np.argsort(-typicality(latents, confident_rows, own_train, c.seed[0]), kind="stable")]
     for start in range(0, len(order), 256):
         chunk = order[start:start + 256]
-        ok = np.flatnonzero(nearest_distance(data.obs[chunk], others_states) >= far)
+        ok = np.flatnonzero(apart(chunk) >= 1.0)
         if len(ok):
             return int(chunk[ok[0]])
     pool = confident_rows if len(confident_rows) else own
     surest = pool[np.argsort(-margins(outputs[pool], c.action, c.q_values), kind="stable")[:FALLBACK_STATES]]
-    return int(surest[np.argmax(nearest_distance(data.obs[surest], others_states))])
+    return int(surest[np.argmax(apart(surest))])
 
 
 def random_state(c: Candidates) -> int:
