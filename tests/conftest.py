@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pixel_envs
@@ -40,6 +41,16 @@ def quick_manifest(path: Path, **overrides: object) -> Path:
     }
     base.update(overrides)
     return write_manifest(path, **base)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def temp_files_in_the_session_folder(tmp_path_factory: pytest.TempPathFactory):
+    """Libraries that write to tempfile's folder write into this session's instead of the machine's /tmp (SB3 makes
+    an empty SB3-<time> folder there on every learn() without a logger), so a test run leaves nothing behind."""
+    before = tempfile.tempdir
+    tempfile.tempdir = str(tmp_path_factory.mktemp("tempfile"))
+    yield
+    tempfile.tempdir = before
 
 
 @pytest.fixture
