@@ -1,10 +1,11 @@
 """Agents that are not examples, trained here and wrapped as a new user would: SB3 DQN and A2C, sb3-contrib QR-DQN,
-and a dueling TorchScript Q-net.
+and a dueling TorchScript Q-net on CartPole-v1; an SB3 DQN and PPO on Acrobot-v1, an environment no example uses.
 
     python benchmarks/bench_unseen.py [AGENT ...]   # default: every agent; 5-10 minutes each on 2 cores
 
-Each SB3 agent is trained with the RL Baselines3 Zoo's CartPole-v1 settings for its algorithm (the best greedy
-checkpoint kept, looked at every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
+Each SB3 agent is trained with the RL Baselines3 Zoo's settings for its algorithm and environment (the Acrobot PPO
+without the zoo's VecNormalize, and for 300,000 of its 1,000,000 steps; the best greedy checkpoint kept, looked at
+every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
 q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
 `agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default, and
 again with one prototype per action, chosen as the paper does (`class_mean`): fidelity with each, and the black box's
@@ -30,16 +31,19 @@ sys.path.insert(0, str(HERE))
 
 from common import machine  # noqa: E402
 
-ENV = "CartPole-v1"
 CHECK_EVERY = 5000
 OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "gamma": 0.99,
               "target_update_interval": 10, "train_freq": 256, "gradient_steps": 128, "exploration_fraction": 0.16,
               "exploration_final_eps": 0.04}
 AGENTS = {
-    # name: (package, algorithm, constructor options, environments, training steps)
-    "dqn": ("stable_baselines3", "DQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 80_000),
-    "a2c": ("stable_baselines3", "A2C", {"ent_coef": 0.0}, 8, 500_000),
-    "qrdqn": ("sb3_contrib", "QRDQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256], "n_quantiles": 10}}, 1, 80_000),
+    # name: (package, algorithm, constructor options, environments, training steps, environment id)
+    "dqn": ("stable_baselines3", "DQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 80_000, "CartPole-v1"),
+    "a2c": ("stable_baselines3", "A2C", {"ent_coef": 0.0}, 8, 500_000, "CartPole-v1"),
+    "qrdqn": ("sb3_contrib", "QRDQN", {**OFF_POLICY, "policy_kwargs": {"net_arch": [256, 256], "n_quantiles": 10}}, 1, 80_000, "CartPole-v1"),
+    "acrobot-dqn": ("stable_baselines3", "DQN", {"learning_rate": 6.3e-4, "batch_size": 128, "buffer_size": 50_000, "learning_starts": 0, "gamma": 0.99,
+                    "target_update_interval": 250, "train_freq": 4, "gradient_steps": -1, "exploration_fraction": 0.12,
+                    "exploration_final_eps": 0.1, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 100_000, "Acrobot-v1"),
+    "acrobot-ppo": ("stable_baselines3", "PPO", {"n_steps": 256, "gae_lambda": 0.94, "gamma": 0.99, "n_epochs": 4, "ent_coef": 0.0}, 16, 300_000, "Acrobot-v1"),
 }
 DERIVED = {"dueling": "dqn"}
 """Agents rebuilt from a trained one (same function, another architecture and format)."""
@@ -47,11 +51,15 @@ Q_NETWORKS = {"dueling"}
 """Given to init with --q-values, as README tells the user of a custom Q-network (SB3 zips say it themselves)."""
 
 
-def greedy(model) -> float:
-    """Mean return of `model.predict(deterministic=True)` over 10 seeded episodes."""
+def env_id(name: str) -> str:
+    return AGENTS[DERIVED.get(name, name)][5]
+
+
+def greedy(model, env_name: str) -> float:
+    """Mean return of `model.predict(deterministic=True)` over 10 seeded episodes of `env_name`."""
     import gymnasium as gym
 
-    env, returns = gym.make(ENV), []
+    env, returns = gym.make(env_name), []
     for k in range(10):
         obs, _ = env.reset(seed=100 + k)
         done, total = False, 0.0
@@ -72,7 +80,7 @@ def train(name: str, out: Path) -> float:
     from stable_baselines3.common.env_util import make_vec_env
 
     torch.set_num_threads(1)
-    package, algorithm, options, envs, steps = AGENTS[name]
+    package, algorithm, options, envs, steps, env_name = AGENTS[name]
     out.parent.mkdir(parents=True, exist_ok=True)
 
     class KeepBest(BaseCallback):
@@ -81,20 +89,20 @@ def train(name: str, out: Path) -> float:
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.due:
                 self.due += CHECK_EVERY
-                score = greedy(self.model)
+                score = greedy(self.model, env_name)
                 if score > self.best:
                     self.best = score
                     self.model.save(out)
             return True
 
     cls = getattr(importlib.import_module(package), algorithm)
-    model = cls("MlpPolicy", make_vec_env(ENV, n_envs=envs, seed=0), seed=0, verbose=0, **options)
+    model = cls("MlpPolicy", make_vec_env(env_name, n_envs=envs, seed=0), seed=0, verbose=0, **options)
     keeper = KeepBest()
     model.learn(steps, callback=keeper)
     return keeper.best
 
 
-def dueling(zip_path: Path, out: Path) -> float:
+def dueling(zip_path: Path, out: Path, env_name: str) -> float:
     """The DQN zip's Q-network as a TorchScript dueling net with the same outputs; its greedy return."""
     import torch
     from stable_baselines3 import DQN
@@ -129,7 +137,7 @@ def dueling(zip_path: Path, out: Path) -> float:
             with torch.no_grad():
                 return int(self.module(torch.as_tensor(obs, dtype=torch.float32)[None]).argmax()), None
 
-    return greedy(Greedy(torch.jit.load(str(out))))
+    return greedy(Greedy(torch.jit.load(str(out))), env_name)
 
 
 def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> tuple[Path, float]:
@@ -138,7 +146,7 @@ def agent_file(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) 
         if name in DERIVED:
             source, _ = agent_file(DERIVED[name], folder, trained)
             path = folder / f"{name}.pt"
-            trained[name] = (path, dueling(source, path))
+            trained[name] = (path, dueling(source, path, env_id(name)))
         else:
             path = folder / f"{name}.zip"
             trained[name] = (path, train(name, path))
@@ -159,7 +167,7 @@ def describe(name: str) -> tuple[str, int]:
     """(what the agent is, its training steps)."""
     if name in DERIVED:
         return f"{DERIVED[name]}'s Q-function as a dueling TorchScript net", describe(DERIVED[name])[1]
-    package, algorithm, _, _, steps = AGENTS[name]
+    package, algorithm, _, _, steps, _ = AGENTS[name]
     return f"{package}.{algorithm}", steps
 
 
@@ -170,12 +178,12 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     from pwconvert.pipeline.wrap import wrap
 
     what, steps = describe(name)
-    result: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "algorithm": what,
+    result: dict = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), "algorithm": what, "env": env_id(name),
                     "training_steps": steps, "wraps": {}}
     agent, result["agent_greedy_return"] = agent_file(name, folder, trained)
     work = folder / name
     work.mkdir()
-    starter = yaml.safe_load(starter_manifest(agent, ENV, q_values=True if name in Q_NETWORKS else None))
+    starter = yaml.safe_load(starter_manifest(agent, env_id(name), q_values=True if name in Q_NETWORKS else None))
     per_action = len(starter["actions"][0]["prototypes"])
     manifests = {f"init's manifest ({per_action} prototype{'s' if per_action > 1 else ''} per action)": starter,
                  "1 prototype per action, select: class_mean": first_only(starter, "class_mean")}
@@ -197,7 +205,7 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
 
 def report(r: dict) -> str:
     lines = [
-        f"# Agents that are not examples: trained on {ENV} here, wrapped with every default",
+        "# Agents that are not examples: trained here, wrapped with every default",
         "",
         "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
         "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
@@ -219,7 +227,7 @@ def report(r: dict) -> str:
             rounds = " -> ".join(f"{100 * x['value']:.2f}%" for x in w["dagger"]["rounds"])
             tie = f"{100 * fid['on_policy_near_tie']:.2f}%" if "on_policy_near_tie" in fid else "-"
             lines.append(
-                f"| {name}: {a['algorithm']}, {a['training_steps']} steps, greedy {a['agent_greedy_return']:.1f} ({a['measured'][:10]}, {a['machine']['cpu']}) | "
+                f"| {name}: {a['algorithm']} on {a['env']}, {a['training_steps']} steps, greedy {a['agent_greedy_return']:.1f} ({a['measured'][:10]}, {a['machine']['cpu']}) | "
                 f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
                 f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
                 f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "

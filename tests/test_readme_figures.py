@@ -64,6 +64,8 @@ DQN_INIT = f"agents/dqn/{INIT}"
 A2C_INIT = "agents/a2c/wraps/init's manifest (1 prototype per action)"
 QRDQN_INIT = f"agents/qrdqn/{INIT}"
 DUELING_INIT = f"agents/dueling/{INIT}"
+ACROBOT_DQN_INIT = f"agents/acrobot-dqn/{INIT}"
+ACROBOT_PPO_INIT = "agents/acrobot-ppo/wraps/init's manifest (1 prototype per action)"
 
 
 def normalize(text: str) -> str:
@@ -187,6 +189,13 @@ def below(value: Value, bound: Value) -> Calc:
 def only_if(value: Value, condition: Value) -> Calc:
     """`value`, where README states `condition` of it; otherwise a text no placeholder prints, so the passage fails."""
     return Calc(lambda v, ok: v if ok else f"{v} (the condition README states is false)", (value, condition))
+
+
+def outside_bound(wrap: str) -> Calc:
+    """A wrap's 30-episode reward, where README says it is more than 5% of the black box's below it."""
+    def check(ours: float, theirs: float) -> object:
+        return ours if ours < theirs - 0.05 * abs(theirs) else f"{ours} (within 5% of {theirs})"
+    return Calc(check, (J(UNSEEN, f"{wrap}/evaluation/pwnet/mean"), J(UNSEEN, f"{wrap}/evaluation/black_box/mean")))
 
 
 def least_confidence(wrap: str) -> Calc:
@@ -403,6 +412,14 @@ FIGURES: list[Figure] = [
       "against {:.1%}, {:.1%} and {:.1%} with `confident`.",
       *(J(UNSEEN, f"agents/{a}/{CLASS_MEAN}/fidelity/on_policy") for a in ("dqn", "qrdqn", "dueling", "a2c")), J(UNSEEN, f"{A2C_INIT}/fidelity/on_policy"),
       *(least_confidence(f"agents/{a}/{wraps}") for wraps in (CLASS_MEAN, ONE) for a in ("dqn", "qrdqn", "dueling"))),
+    F("On Acrobot-v1, which no example uses, an SB3 DQN agrees with its wrapper on {:.2%} of the states the wrapper visits ({:.2%} within {:.0%} "
+      "of the best Q-value) and scores {:.1f} against the agent's {:.1f}. An SB3 PPO agrees on {:.2%}, but scores {:.1f} against the agent's {:.1f} "
+      "on the {} evaluation episodes (paired by seed, {:.1f} ± {:.1f}): outside the issue's 5% bound on that statistic.",
+      J(UNSEEN, f"{ACROBOT_DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{ACROBOT_DQN_INIT}/fidelity/on_policy_near_tie"),
+      Const("pwconvert/pipeline/fidelity.py", "NEAR_TIE"), J(UNSEEN, f"{ACROBOT_DQN_INIT}/evaluation/pwnet/mean"),
+      J(UNSEEN, f"{ACROBOT_DQN_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/fidelity/on_policy"),
+      outside_bound(ACROBOT_PPO_INIT), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/episodes"),
+      J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/se")),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),
