@@ -83,8 +83,8 @@ def confident(c: Candidates) -> int:
 
     Among the action's free training states in the top CONFIDENT_SHARE by the black box's margin, the densest in
     latent space (most like the action's other states) that is at least DISTINCT_SHARE of the typical distance
-    between visited states from every other action's prototype, in observation space and in latent space (the two
-    wrap's look-alike warning judges), and at least MIN_STEP_GAP steps from any prototype of the same episode.
+    between visited states from every other action's prototype, in observation space and in latent space (wrap's
+    look-alike warning judges both), and at least MIN_STEP_GAP steps from any prototype of the same episode.
     Where no sure state is that far, the most distinct sure state is taken (wrap warns).
     """
     data, chose = c.data, c.data.actions - c.action_space.start
@@ -109,8 +109,8 @@ def confident(c: Candidates) -> int:
     def apart(rows: np.ndarray) -> np.ndarray:
         """Each row's distance to the nearest other action's prototype over the distance required, in the space where
         that ratio is smaller: 1 or more is far enough in both."""
-        ratios = [nearest_distance(values[rows], others) / far if far > 0 else np.full(len(rows), np.inf)
-                  for values, others, far in ((data.obs, others_obs, far_obs), (latents, latents[others_rows], far_latent))]
+        ratios = [nearest_distance(values[rows], theirs) / far if far > 0 else np.full(len(rows), np.inf)
+                  for values, theirs, far in ((data.obs, others_obs, far_obs), (latents, latents[others_rows], far_latent))]
         return np.minimum(*ratios)
 
     confident_rows = own[sure >= threshold]
