@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import LUNARLANDER
+from conftest import LUNARLANDER, ROOT
 
 from pwconvert.pipeline.validate import validate_bundle
 
@@ -39,8 +39,6 @@ def test_cartpole_example_meets_the_paper(example_wrap) -> None:
 @pytest.mark.slow
 def test_pendulum_continuous_example(tmp_path) -> None:
     """SAC with tanh squashing and unscaling: the wrapper learns the action before unscaling, in [-1, 1]."""
-    from conftest import ROOT
-
     from pwconvert.pipeline.wrap import wrap
 
     folder = ROOT / "examples" / "pendulum"
@@ -58,8 +56,6 @@ def test_pendulum_continuous_example(tmp_path) -> None:
 def test_lunarlander_dqn_example_meets_the_value_based_bar(tmp_path) -> None:
     """Issue 13's bar for a value-based agent, at the manifest's own training seed: on-policy agreement >= 95%, or
     >= 97% within 1% of the best Q-value with >= 75% exact; reward within 5% of the black box's over 30 episodes."""
-    from conftest import ROOT
-
     from pwconvert.pipeline.wrap import wrap
 
     folder = ROOT / "examples" / "lunarlander_dqn"

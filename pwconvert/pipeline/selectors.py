@@ -102,7 +102,7 @@ def confident(c: Candidates) -> int:
     latents = data.extras["latents"]
     others = [p for p in c.chosen if p.action != c.action]
     others_obs = np.stack([p.state for p in others]) if others else np.empty((0, *np.shape(data.obs[own[0]])), np.float32)
-    others_rows = np.array([p.row for p in others if p.row is not None], np.int64)  # a state from a file has no latent yet
+    others_latents = latents[np.array([p.row for p in others if p.row is not None], np.int64)]  # a state from a file has no latent yet
     far_obs = DISTINCT_SHARE * typical_distance(data.obs, c.train_rows, c.seed[0])
     far_latent = DISTINCT_SHARE * typical_distance(latents, c.train_rows, c.seed[0])
 
@@ -110,7 +110,7 @@ def confident(c: Candidates) -> int:
         """Each row's distance to the nearest other action's prototype over the distance required, in the space where
         that ratio is smaller: 1 or more is far enough in both."""
         ratios = [nearest_distance(values[rows], theirs) / far if far > 0 else np.full(len(rows), np.inf)
-                  for values, theirs, far in ((data.obs, others_obs, far_obs), (latents, latents[others_rows], far_latent))]
+                  for values, theirs, far in ((data.obs, others_obs, far_obs), (latents, others_latents, far_latent))]
         return np.minimum(*ratios)
 
     confident_rows = own[sure >= threshold]
