@@ -205,3 +205,43 @@ def test_a_prototype_of_an_action_the_black_box_never_chose_says_so(tmp_path: Pa
     data = _trajectories(obs, latents, outputs)
     _, never = _clarity(data, select_prototypes(_index_manifest(tmp_path, (10, 200)), data, np.arange(400), DISCRETE, OBS))
     assert "never chose action 1 in the collected data" in never["warnings"][0] and "confident" not in never["warnings"][0]
+
+
+def _counted_manifest(tmp_path: Path, counts: tuple[int, int]) -> object:
+    data = yaml.safe_load(EXAMPLE_MANIFEST.read_text())
+    for action, count in zip(data["actions"], counts):
+        action["prototypes"] = [{"name": f"{action['name']} {k}", "weight": 1.0, "state": {"select": "confident"}} for k in range(count)]
+    path = tmp_path / "manifest.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_manifest(path)
+
+
+def test_confident_takes_the_closest_state_for_an_action_the_black_box_never_chose(tmp_path: Path) -> None:
+    """A starter manifest must wrap an agent that never takes an action (a PPO on Acrobot that never idles): the
+    prototype is the state where the black box comes closest to choosing it, and wrap says it does not show it."""
+    obs, latents, outputs = _random()
+    outputs[:, 0] = np.abs(outputs[:, 0]) + outputs[:, 1] + 0.5  # action 0 everywhere, by margins that differ
+    data = _trajectories(obs, latents, outputs)
+    train = np.arange(300)
+    chosen = select_prototypes(_counted_manifest(tmp_path, (1, 2)), data, train, DISCRETE, OBS)
+    closest = train[np.argsort(-scores.margins(data.extras["outputs"][train], 1, False), kind="stable")]
+    assert chosen[1].row == closest[0] and chosen[1].action == 1
+    second = chosen[2].row  # the next closest at least MIN_STEP_GAP steps away from the earlier prototypes' moments
+    apart = [r for r in closest if all(data.episode[r] != data.episode[p.row] or abs(int(data.step[r]) - int(data.step[p.row])) >= scores.MIN_STEP_GAP for p in chosen[:2])]
+    assert second == apart[0] and second in train
+    warnings = _clarity(data, chosen)
+    assert all("never chose action 1 in the collected data" in w["warnings"][0] for w in warnings[1:])
+
+
+def test_confident_for_a_rare_action_says_to_give_it_fewer_prototypes(tmp_path: Path) -> None:
+    """An action chosen in one training state only: its first prototype is that state; its second cannot show the
+    action chosen, and the warning names the fix (not `confident` again)."""
+    obs, latents, outputs = _random()
+    outputs[:, 0] = np.abs(outputs[:, 0]) + outputs[:, 1] + 0.5
+    outputs[42] = [-3.0, 3.0]  # the only state where the black box chooses action 1
+    data = _trajectories(obs, latents, outputs)
+    chosen = select_prototypes(_counted_manifest(tmp_path, (1, 2)), data, np.arange(400), DISCRETE, OBS)
+    assert chosen[1].row == 42 and int(data.actions[chosen[2].row]) == 0
+    assert abs(int(data.step[chosen[2].row]) - int(data.step[42])) >= scores.MIN_STEP_GAP or data.episode[chosen[2].row] != data.episode[42]
+    text = _clarity(data, chosen)[2]["warnings"][0]
+    assert "chose that action in only 1 of 400 collected states" in text and "fewer prototypes" in text

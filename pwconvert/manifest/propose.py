@@ -33,12 +33,18 @@ class Candidate:
     distinct: float | None
     """Observation distance to the nearest other action's candidate, over the median random-pair distance."""
     sha256: str
+    chooses: int
+    """The action the black box chooses at this state (another than `action` where it never chose that one in a free state)."""
+    shown: bool
+    """Whether the black box chooses `action` here."""
 
     def state(self) -> str:
         return f"{{index: {self.row}}}"
 
     def summary(self) -> str:
         apart = "" if self.distinct is None else f", {self.distinct:.2f}x the typical distance from other candidates"
+        if not self.shown:
+            return f"episode {self.episode} step {self.step}, as close as it comes to this action (it chooses action {self.chooses} here){apart}"
         surest = max(1, round(100 * (1 - self.confidence)))
         return f"episode {self.episode} step {self.step}, among the surest {surest}% of its action's states{apart}"
 
@@ -78,7 +84,7 @@ def propose(manifest: Manifest, black_box, count: int) -> Proposal:
     found: list[list[Candidate]] = []
     for action, picked in enumerate(rows):
         if not picked:
-            raise ManifestError(f"init --propose: the black box never chose '{manifest.actions[action].name}' (action {action + space.start}) in {len(data.episode_seeds)} episodes, so it has no candidate; collect more data or choose its state with {{file: ...}}.")
+            raise ManifestError(f"init --propose: every training state was taken before '{manifest.actions[action].name}' (action {action + space.start}) got a candidate; collect more data (data.episodes) or propose fewer candidates.")
         own = scores.margins(outputs[labels == action], action, black_box.q_values)
         others = np.stack([c.state for c in chosen if c.action != action]) if len(chosen) > len(picked) else None
         found.append([
@@ -86,7 +92,7 @@ def propose(manifest: Manifest, black_box, count: int) -> Proposal:
                 action, row, int(data.episode[row]), int(data.step[row]),
                 float(scores.percentile(own, scores.margins(outputs[[row]], action, black_box.q_values))[0]),
                 None if others is None or scale == 0 else float(scores.nearest_distance(data.obs[[row]], others)[0] / scale),
-                state_sha256(data.obs[row]),
+                state_sha256(data.obs[row]), int(data.actions[row]), int(labels[row]) == action,
             )
             for row in picked
         ])

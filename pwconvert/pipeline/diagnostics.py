@@ -91,15 +91,21 @@ def prototype_clarity(
         rank = float(scores.percentile(scores.margins(own, proto.action, q_values), at)[0]) if len(own) else 0.0
         found[j]["confidence_percentile"] = rank
         picks = int(np.argmax(outputs[j]))
+        chosen_by_confident = proto.spec.state.kind == "select" and proto.spec.state.selector == "confident"
         if picks != proto.action and not len(own):
             found[j]["warnings"].append(
                 f"prototype '{proto.spec.name}': the black box never chose action {proto.action + start} in the collected data, so no state shows it "
                 f"choosing that action (here it chooses {picks + start}); people will read this prototype as behaviour the agent does not show"
             )
+        elif picks != proto.action and chosen_by_confident:
+            found[j]["warnings"].append(
+                f"prototype '{proto.spec.name}': the black box chooses action {picks + start} there, not the action it stands for: it chose that action in only "
+                f"{len(own)} of {len(data)} collected states, and the earlier prototypes took them or their moments, so {{select: confident}} took the state "
+                "where it comes closest; give the action fewer prototypes, or collect more data"
+            )
         elif picks != proto.action:
             found[j]["warnings"].append(f"prototype '{proto.spec.name}': the black box itself chooses action {picks + start} there, not the action it stands for; choose a state where it is sure ({{select: confident}})")
         elif rank < scores.UNSURE_SHARE:
-            chosen_by_confident = proto.spec.state.kind == "select" and proto.spec.state.selector == "confident"
             fix = (
                 f"{{select: confident}} found no surer state the earlier prototypes left free, as the black box chose this action in only "
                 f"{len(own)} of {len(data)} collected states: give the action fewer prototypes, or collect more data"

@@ -85,17 +85,18 @@ def confident(c: Candidates) -> int:
     latent space (most like the action's other states) that is at least DISTINCT_SHARE of the typical distance
     between visited states from every other action's prototype, in observation space and in latent space (wrap's
     look-alike warning judges both), and at least MIN_STEP_GAP steps from any prototype of the same episode.
-    Where no sure state is that far, the most distinct sure state is taken (wrap warns).
+    Where no sure state is that far, the most distinct sure state is taken (wrap warns). Where the black box chose
+    the action in no free state that far from the earlier prototypes (an action it never or rarely takes), the state
+    where it comes closest to choosing it is taken, as `{ideal: one-hot}` would, so that a starter manifest wraps
+    any agent; wrap warns that the prototype does not show the action chosen.
     """
     data, chose = c.data, c.data.actions - c.action_space.start
-    own = c.rows[chose[c.rows] == c.action]
-    if len(own) == 0:
-        raise NoCandidate(f"the black box never chose this action in {len(c.train_rows)} training states")
+    outputs = data.extras["outputs"]
     earlier = np.array([p.row for p in c.chosen if p.row is not None], np.int64)
+    own = c.rows[chose[c.rows] == c.action]
     own = own[step_gaps(data, own, earlier) >= MIN_STEP_GAP]
     if len(own) == 0:
-        raise NoCandidate(f"every state where the black box chose this action is within {MIN_STEP_GAP - 1} steps of an earlier prototype")
-    outputs = data.extras["outputs"]
+        return _closest(c, earlier)
     own_train = c.train_rows[chose[c.train_rows] == c.action]
     threshold = np.quantile(margins(outputs[own_train], c.action, c.q_values), 1 - CONFIDENT_SHARE)
     sure = margins(outputs[own], c.action, c.q_values)
@@ -123,6 +124,16 @@ def confident(c: Candidates) -> int:
     pool = confident_rows if len(confident_rows) else own
     surest = pool[np.argsort(-margins(outputs[pool], c.action, c.q_values), kind="stable")[:FALLBACK_STATES]]
     return int(surest[np.argmax(apart(surest))])
+
+
+def _closest(c: Candidates, earlier: np.ndarray) -> int:
+    """The free state where the black box comes closest to choosing the action (its largest margin), away from the
+    earlier prototypes' moments where any state is."""
+    if len(c.rows) == 0:
+        raise NoCandidate(f"every one of the {len(c.train_rows)} training states is another prototype's")
+    apart = c.rows[step_gaps(c.data, c.rows, earlier) >= MIN_STEP_GAP]
+    pool = apart if len(apart) else c.rows
+    return int(pool[np.argmax(margins(c.data.extras["outputs"][pool], c.action, c.q_values))])
 
 
 def random_state(c: Candidates) -> int:
