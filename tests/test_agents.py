@@ -257,3 +257,32 @@ def test_the_schema_lists_exactly_the_registered_formats() -> None:
 
     schema = json.loads((Path(__file__).parent.parent / "schemas" / "manifest.schema.json").read_text())
     assert sorted(schema["properties"]["agent"]["properties"]["format"]["enum"]) == sorted(["auto", *SUPPORTED])
+
+
+def test_a_trusted_pickle_finds_its_class_beside_the_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`torch.save(agent)` in the user's project: the class's module sits beside the checkpoint (or the manifest), not on
+    the console script's sys.path, and loading must still find it, and say where it looked when it cannot."""
+    import importlib
+    import shutil
+    import sys
+
+    project, elsewhere = tmp_path / "project", tmp_path / "elsewhere"
+    project.mkdir(), elsewhere.mkdir()
+    (project / "pickled_project_agent.py").write_text(
+        "from torch import nn\n\nclass ProjectAgent(nn.Module):\n"
+        "    def __init__(self):\n        super().__init__()\n        self.body = nn.Sequential(nn.Linear(4, 8), nn.Tanh())\n        self.head = nn.Linear(8, 2)\n\n"
+        "    def forward(self, x):\n        return self.head(self.body(x))\n"
+    )
+    monkeypatch.syspath_prepend(str(project))
+    module = importlib.import_module("pickled_project_agent")
+    torch.save(module.ProjectAgent().eval(), project / "agent.pt")
+    sys.path.remove(str(project))
+    del sys.modules["pickled_project_agent"]  # as in a fresh `pwconvert` process
+    monkeypatch.chdir(elsewhere)
+
+    assert load_black_box(project / "agent.pt", AgentSpec(), OBS4, trust=True).head.name == "head"
+    del sys.modules["pickled_project_agent"]
+    shutil.copy(project / "agent.pt", elsewhere / "agent.pt")
+    with pytest.raises(AgentError, match=r"No module named 'pickled_project_agent'; looked in .*elsewhere and on PYTHONPATH"):
+        load_black_box(elsewhere / "agent.pt", AgentSpec(base_dir=elsewhere), OBS4, trust=True)
+    assert str(project) not in sys.path and str(elsewhere) not in sys.path

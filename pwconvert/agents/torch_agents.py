@@ -7,11 +7,13 @@ unpickled, so it is loaded only with `trust=True` (the CLI's --trust-checkpoint)
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import pickle
+import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +63,18 @@ def _pickled_class_module(path: Path) -> str:
     return str(getattr(obj, "pickled_module", "")) if isinstance(obj, Inert) else ""
 
 
+@contextlib.contextmanager
+def _on_path(folders: list[str]) -> Iterator[None]:
+    """`folders` first on sys.path for the block; the modules imported from them stay imported."""
+    added = [f for f in folders if f not in sys.path]
+    sys.path[:0] = added
+    try:
+        yield
+    finally:
+        for folder in added:
+            sys.path.remove(folder)
+
+
 def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: dict[str, Any] | None = None) -> torch.nn.Module:
     """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`).
 
@@ -81,12 +95,14 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: 
                 "better, save the agent as TorchScript (torch.jit.script(agent).save('agent.pt')), which loads safely, "
                 "or save its state_dict and name a factory in agent.factory."
             ) from exc
+        searched = list(dict.fromkeys(str(d.resolve()) for d in (spec.base_dir, path.parent) if d is not None))
         try:
-            obj = torch.load(path, map_location="cpu", weights_only=False)  # trusted by the user's explicit flag
+            with _on_path(searched):  # the class's module, as a factory's, may sit beside the manifest or the checkpoint
+                obj = torch.load(path, map_location="cpu", weights_only=False)  # trusted by the user's explicit flag
         except (ModuleNotFoundError, AttributeError) as exc:
             raise AgentError(
-                f"{path}: the pickle refers to code that cannot be imported here ({exc}). Put the module that defines "
-                "the agent's class on PYTHONPATH, or save the agent as TorchScript instead."
+                f"{path}: the pickle refers to code that cannot be imported here ({exc}; looked in {', '.join(searched)} and on "
+                "PYTHONPATH). Put the module that defines the agent's class there, or save the agent as TorchScript instead."
             ) from exc
         except Exception as exc:  # noqa: BLE001 - a damaged pickle raises UnpicklingError, EOFError, ValueError, ...
             raise AgentError(f"{path}: torch.load failed: {last_line(exc)}. Check that the file is complete and was written by torch.save.") from exc
