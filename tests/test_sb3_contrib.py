@@ -1,4 +1,4 @@
-"""sb3-contrib zips (QR-DQN, TQC, TRPO): rebuilt like stable-baselines3's, against the models' own predict()."""
+"""sb3-contrib zips (QR-DQN, TQC, TRPO, ARS): rebuilt like stable-baselines3's, against the models' own predict()."""
 
 from __future__ import annotations
 
@@ -22,14 +22,18 @@ from pwconvert.pipeline.envs import make_env, spaces_of
 pytest.importorskip("sb3_contrib")
 runner = CliRunner()
 
-# name: (algorithm, env id, constructor options, training steps)
+# name: (algorithm, policy, env id, constructor options, training steps)
 CONTRIB = {
-    "qrdqn": ("QRDQN", "CartPole-v1", {"learning_starts": 50, "buffer_size": 1000, "policy_kwargs": {"net_arch": [32, 32], "n_quantiles": 10}}, 300),
+    "qrdqn": ("QRDQN", "MlpPolicy", "CartPole-v1", {"learning_starts": 50, "buffer_size": 1000, "policy_kwargs": {"net_arch": [32, 32], "n_quantiles": 10}}, 300),
     # n_quantiles left at its default (200): not in the zip's policy_kwargs, so read from the last layer's shape
-    "qrdqn-default": ("QRDQN", "CartPole-v1", {"learning_starts": 50, "buffer_size": 1000, "policy_kwargs": {"net_arch": [32]}}, 120),
-    "tqc": ("TQC", "Pendulum-v1", {"learning_starts": 100, "buffer_size": 1000,
+    "qrdqn-default": ("QRDQN", "MlpPolicy", "CartPole-v1", {"learning_starts": 50, "buffer_size": 1000, "policy_kwargs": {"net_arch": [32]}}, 120),
+    "tqc": ("TQC", "MlpPolicy", "Pendulum-v1", {"learning_starts": 100, "buffer_size": 1000,
                                    "policy_kwargs": {"net_arch": [32, 32], "n_quantiles": 5, "n_critics": 2}}, 160),
-    "trpo": ("TRPO", "CartPole-v1", {"n_steps": 128, "batch_size": 64, "policy_kwargs": {"net_arch": [32, 32]}}, 256),
+    "trpo": ("TRPO", "MlpPolicy", "CartPole-v1", {"n_steps": 128, "batch_size": 64, "policy_kwargs": {"net_arch": [32, 32]}}, 256),
+    # the linear policy: no bias, no hidden layer; the MLP policy squashes Box actions with a final Tanh by default
+    "ars-linear": ("ARS", "LinearPolicy", "CartPole-v1", {"n_delta": 2}, 200),
+    "ars-mlp": ("ARS", "MlpPolicy", "Pendulum-v1", {"n_delta": 2, "policy_kwargs": {"net_arch": [16, 16]}}, 400),
+    "ars-mlp-discrete": ("ARS", "MlpPolicy", "CartPole-v1", {"n_delta": 2, "policy_kwargs": {"net_arch": [16]}}, 200),
 }
 HEADS = {"qrdqn": "quantile_net.quantile_net.4", "qrdqn-default": "quantile_net.quantile_net.2", "tqc": "actor.mu"}
 QUANTILES = {"qrdqn": 10, "qrdqn-default": 200}
@@ -45,8 +49,8 @@ def contrib_zoo(tmp_path_factory: pytest.TempPathFactory):
 
     def get(name: str):
         if name not in trained:
-            algorithm, env_id, options, steps = CONTRIB[name]
-            model = getattr(sb3_contrib, algorithm)("MlpPolicy", make_env(EnvSpec(env_id)), seed=0, verbose=0, device="cpu", **options)
+            algorithm, policy, env_id, options, steps = CONTRIB[name]
+            model = getattr(sb3_contrib, algorithm)(policy, make_env(EnvSpec(env_id)), seed=0, verbose=0, device="cpu", **options)
             model.learn(total_timesteps=steps)
             path = folder / f"{name}.zip"
             model.save(path)
@@ -121,6 +125,25 @@ def test_trpo_reproduces_predict(contrib_zoo) -> None:
     _check_reproduces(black_box, model, env_id)
 
 
+# name: (head, latent size, squash, post-processing)
+ARS = {
+    "ars-linear": ("action_net.0", 4, "identity", "argmax"),
+    "ars-mlp": ("action_net.4", 16, "tanh", "tanh, unscale to bounds"),
+    "ars-mlp-discrete": ("action_net.2", 16, "identity", "argmax"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ARS))
+def test_ars_reproduces_predict(name: str, contrib_zoo) -> None:
+    model, path, env_id = contrib_zoo(name)
+    observation, _ = _spaces(env_id)
+    black_box = load_black_box(path, AgentSpec(), observation)
+    assert black_box.format == "sb3" and black_box.details["algorithm"] == "ARS"
+    head, latent_size, squash, post = ARS[name]
+    assert (black_box.head.name, black_box.latent_size, black_box.squash, black_box.details["postprocessing"]) == (head, latent_size, squash, post)
+    _check_reproduces(black_box, model, env_id)
+
+
 def _refuse(*args, **kwargs):
     raise AssertionError("pwconvert unpickled something of an SB3 zip")
 
@@ -169,7 +192,7 @@ def test_unsupported_policies_list_qrdqn_and_tqc(contrib_zoo, tmp_path: Path) ->
         return json.dumps(data).encode()
 
     other = rewrite_zip(path, tmp_path / "recurrent.zip", recurrent)
-    with pytest.raises(AgentError, match=r"sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3.*QR-DQN, TQC and TRPO"):
+    with pytest.raises(AgentError, match=r"sb3_contrib.ppo_recurrent.policies' is not supported.*PPO, A2C, DQN, SAC and TD3.*QR-DQN, TQC, TRPO and ARS"):
         load_black_box(other, AgentSpec(), None)
 
 

@@ -1,4 +1,4 @@
-"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; sb3-contrib's QR-DQN, TQC, TRPO; MlpPolicy and CnnPolicy), rebuilt without unpickling.
+"""stable-baselines3 zips (PPO, A2C, DQN, SAC, TD3; sb3-contrib's QR-DQN, TQC, TRPO, ARS; MlpPolicy and CnnPolicy), rebuilt without unpickling.
 
 A zip holds `data` (JSON whose non-JSON values are base64 cloudpickle, each with readable fields beside it) and
 `policy.pth` (a state dict). pwconvert reads only the readable JSON fields and loads `policy.pth` with
@@ -14,6 +14,8 @@ own module names, so its weights load strictly and its layers keep SB3's names (
                its n_quantiles * n_actions outputs folded into n_actions: the weights and biases averaged over
                the quantiles (predict's mean over quantiles is linear), then argmax
     TQC        as SAC (TQC differs from SAC in its critics only)
+    ARS        features_extractor -> action_net[:-1] -> action_net[-1] (without its final Tanh, which becomes the
+               squash, as TD3's); the linear policy's head takes the flattened observation itself as z
 
 SB3's pre-processing (VecNormalize statistics, channel-first transposition, division of pixels by 255,
 flattening) is part of the rebuilt module and so of the exported graph.
@@ -48,10 +50,11 @@ FAMILIES = {
     "stable_baselines3.td3.policies": "TD3",
     "sb3_contrib.qrdqn.policies": "QR-DQN",
     "sb3_contrib.tqc.policies": "TQC",
+    "sb3_contrib.ars.policies": "ARS",
 }
-SUPPORTED = "stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies and sb3-contrib's QR-DQN, TQC and TRPO policies"
+SUPPORTED = "stable-baselines3's PPO, A2C, DQN, SAC and TD3 policies and sb3-contrib's QR-DQN, TQC, TRPO and ARS policies"
 ACTIVATIONS = {"ReLU": nn.ReLU, "Tanh": nn.Tanh, "ELU": nn.ELU, "LeakyReLU": nn.LeakyReLU, "SiLU": nn.SiLU, "GELU": nn.GELU, "Sigmoid": nn.Sigmoid}
-DEFAULT_ACTIVATION = {"actor-critic (PPO/A2C)": nn.Tanh, "DQN": nn.ReLU, "SAC": nn.ReLU, "TD3": nn.ReLU, "QR-DQN": nn.ReLU, "TQC": nn.ReLU}
+DEFAULT_ACTIVATION = {"actor-critic (PPO/A2C)": nn.Tanh, "DQN": nn.ReLU, "SAC": nn.ReLU, "TD3": nn.ReLU, "QR-DQN": nn.ReLU, "TQC": nn.ReLU, "ARS": nn.ReLU}
 NATURE_CNN = ((8, 4), (4, 2), (3, 1))  # (kernel, stride) of NatureCNN's three convolutions
 
 
@@ -155,7 +158,15 @@ def _policy_options(data: dict[str, Any], family: str, path: Path) -> tuple[type
         if not found or found.group(1) not in ACTIVATIONS:
             raise AgentError(f"{path}: policy activation {kwargs['activation_fn']} is not one pwconvert rebuilds ({', '.join(ACTIVATIONS)}).")
         activation = ACTIVATIONS[found.group(1)]
-    return activation, bool(kwargs.get("normalize_images", True)), bool(kwargs.get("squash_output", False))
+    return activation, bool(kwargs.get("normalize_images", True)), bool(kwargs.get("squash_output", _squashes_by_default(data, family)))
+
+
+def _squashes_by_default(data: dict[str, Any], family: str) -> bool:
+    """ARS's MLP policy (ARSPolicy) squashes Box actions unless told otherwise; its linear policy and the rest do not."""
+    if family != "ARS":
+        return False
+    init = re.search(r"function (\w+)\.__init__", str(_readable(data, "policy_class").get("__init__", "")))
+    return init is None or init.group(1) != "ARSLinearPolicy"
 
 
 class Preprocess(nn.Module):
@@ -220,7 +231,7 @@ def _mlp(state: dict[str, torch.Tensor], prefix: str, activation: type[nn.Module
         weight = state[f"{prefix}.{index}.weight"]
         while len(layers) < index:
             layers.append(activation())
-        layers.append(nn.Linear(weight.shape[1], weight.shape[0]))
+        layers.append(nn.Linear(weight.shape[1], weight.shape[0], bias=f"{prefix}.{index}.bias" in state))
         if trailing or n < len(indices) - 1:
             layers.append(activation())
     return nn.Sequential(*layers)
@@ -324,7 +335,21 @@ class TD3Actor(nn.Module):
         return self.actor.mu(self.actor.features_extractor(self.preprocess(obs)))
 
 
-ACTORS = {"actor-critic (PPO/A2C)": ActorCriticActor, "DQN": DQNActor, "SAC": SACActor, "TD3": TD3Actor, "QR-DQN": QRDQNActor, "TQC": SACActor}
+class ARSActor(nn.Module):
+    """ARS's action_net without its final Tanh, if any (squash_output: it becomes the black box's squash)."""
+
+    def __init__(self, state: dict[str, torch.Tensor], pre: Preprocess, activation: type[nn.Module], path: Path) -> None:
+        super().__init__()
+        self.preprocess = pre
+        self.features_extractor = _features(state, "features_extractor", path)
+        self.action_net = _mlp(state, "action_net", activation, trailing=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.action_net(self.features_extractor(self.preprocess(obs)))
+
+
+ACTORS = {"actor-critic (PPO/A2C)": ActorCriticActor, "DQN": DQNActor, "SAC": SACActor, "TD3": TD3Actor, "QR-DQN": QRDQNActor, "TQC": SACActor,
+          "ARS": ARSActor}
 
 
 @dataclass
@@ -385,7 +410,7 @@ def load_sb3(request: LoadRequest) -> BlackBox:
     """Rebuild the zip's actor and split it; `observation` is the environment's space (None: as declared)."""
     path, spec, observation, vecnormalize = request.path, request.spec, request.observation, request.vecnormalize
     built = rebuild(path, observation, vecnormalize)
-    squash = "tanh" if built.family in ("SAC", "TD3", "TQC") or built.squash_output else "identity"
+    squash = "tanh" if not built.declared_act.discrete and (built.family in ("SAC", "TD3", "TQC") or built.squash_output) else "identity"
     pre = built.preprocess
     steps = (("VecNormalize", pre.normalize), ("HWC->CHW", pre.transpose), ("/255", pre.scale_pixels), ("flatten", not built.cnn))
     details = {
