@@ -59,3 +59,28 @@ def test_an_sb3_dqn_gets_several_prototypes_per_action(sb3_zoo, tmp_path: Path) 
     assert manifest.agent.q_values is None  # known from the zip, not written
     for action in manifest.actions:
         assert [p.state.selector for p in action.prototypes] == ["confident"] * VALUE_BASED_PROTOTYPES
+
+
+def test_an_action_the_black_box_rarely_takes_gets_no_more_prototypes_than_states_that_show_it(tmp_path: Path, monkeypatch) -> None:
+    """Four prototypes per action (a value-based agent), but one action is chosen in two free states only and
+    another never: init --propose writes two and one prototypes for them, not look-alikes of states it never chose."""
+    import pwconvert.manifest.propose as propose_module
+    from pwconvert.manifest.propose import Candidate, Proposal
+    from pwconvert.manifest.starter import _proposed
+
+    def candidate(action: int, row: int, shown: bool) -> Candidate:
+        return Candidate(action, row, 0, row, 0.9, 1.0, f"{row:064x}", action if shown else 0, shown)
+
+    per = [[candidate(0, 10 * k, True) for k in range(4)],
+           [candidate(1, 100 + k, k < 2) for k in range(4)],
+           [candidate(2, 200 + k, False) for k in range(4)]]
+    monkeypatch.setattr(propose_module, "propose", lambda manifest, black_box, count: Proposal(None, per))
+    monkeypatch.setattr(propose_module, "candidate_sheet", lambda manifest, proposal: Image.new("RGB", (1, 1)))
+    entries = [{"name": f"a{i}", "prototypes": [{"name": f"a{i} {k}", "weight": 1.0, "state": {"select": "confident"}} for k in range(4)]}
+               for i in range(3)]
+    header = _proposed(None, None, 4, tmp_path / "sheet.png", entries)
+    assert [[p["state"] for p in e["prototypes"]] for e in entries] == [
+        [{"index": 0}, {"index": 10}, {"index": 20}, {"index": 30}], [{"index": 100}, {"index": 101}], [{"index": 200}]]
+    assert "(written with 2 prototypes: only 2 of its candidates show the black box choosing it)" in header
+    assert "(written with 1 prototype: the black box never chose it)" in header
+    assert header.count("written with") == 2 and header.count("state: {index:") == 12  # every candidate still listed to swap in

@@ -2,9 +2,10 @@
 
 Discrete actions get `confident` prototypes (typical, sure, distinct states: what people read best): one each, or
 VALUE_BASED_PROTOTYPES each for a value-based agent, whose near-tied action values one prototype per action fits on
-only part of its own states (benchmarks/bench_dagger.py, case dqn-4). Each continuous action dimension gets a +1
-and a -1 prototype chosen with `ideal` (the states where the black box pushes that dimension to its upper and to its
-lower bound), with the matching signs in W'. Action and feature names come from the environment where it has them
+only part of its own states (benchmarks/bench_dagger.py, case dqn-4); with `--propose`, an action the black box rarely
+or never takes gets no more of them than it has candidates that show it chosen (one where none does). Each continuous
+action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that
+dimension to its upper and to its lower bound), with the matching signs in W'. Action and feature names come from the environment where it has them
 (`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
 """
 
@@ -58,9 +59,15 @@ def _proposed(parsed, black_box, count: int, sheet: Path, entries: list[dict]) -
              "# candidates (#1, #2, ...); to use another, copy its state and sha256 over (the sha256 pins the state: a wrap on\n"
              "# other data fails instead of quietly showing another state under your name).\n"]
     for entry, per in zip(entries, proposal.candidates):
+        lines.append(f"#   {entry['name']}:\n")
+        shown = [c for c in per if c.shown]  # a prefix: confident falls back only once the action's own states are used up
+        keep = max(1, len(shown)) if len(shown) < len(per) else len(entry["prototypes"])  # no more prototypes than states that show it
+        if not shown or keep < len(entry["prototypes"]):
+            entry["prototypes"] = entry["prototypes"][:keep]
+            lines.append(f"#     (written with {keep} prototype{'s' if keep > 1 else ''}: "
+                         + (f"only {len(shown)} of its candidates show the black box choosing it)\n" if shown else "the black box never chose it)\n"))
         for prototype, candidate in zip(entry["prototypes"], per):
             prototype.update(state={"index": candidate.row}, sha256=candidate.sha256)
-        lines.append(f"#   {entry['name']}:\n")
         lines += [f"#     #{k + 1} state: {c.state()}, sha256: {c.sha256}\n#        {c.summary()}\n" for k, c in enumerate(per)]
     return "".join(lines)
 
