@@ -1,10 +1,12 @@
-"""Agents that are not examples, trained here and wrapped as a new user would: SB3 DQN and A2C, sb3-contrib QR-DQN,
-and a dueling TorchScript Q-net on CartPole-v1; an SB3 DQN and PPO on Acrobot-v1, an environment no example uses.
+"""Agents that are not examples, trained here and wrapped as a new user would: SB3 DQN and A2C, sb3-contrib QR-DQN and
+ARS (its linear policy: z is the observation itself), and a dueling TorchScript Q-net on CartPole-v1; an SB3 DQN and
+PPO on Acrobot-v1, an environment no example uses.
 
     python benchmarks/bench_unseen.py [AGENT ...]   # default: every agent; 5-10 minutes each on 2 cores
 
 Each SB3 agent is trained with the RL Baselines3 Zoo's settings for its algorithm and environment (the Acrobot PPO
-without the zoo's VecNormalize, and for 300,000 of its 1,000,000 steps; the best greedy checkpoint kept, looked at
+without the zoo's VecNormalize, and for 300,000 of its 1,000,000 steps; the ARS with sb3-contrib's defaults but
+n_delta 2; the best greedy checkpoint kept, looked at
 every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
 q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
 `agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default, and
@@ -44,7 +46,10 @@ AGENTS = {
                     "target_update_interval": 250, "train_freq": 4, "gradient_steps": -1, "exploration_fraction": 0.12,
                     "exploration_final_eps": 0.1, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 100_000, "Acrobot-v1"),
     "acrobot-ppo": ("stable_baselines3", "PPO", {"n_steps": 256, "gae_lambda": 0.94, "gamma": 0.99, "n_epochs": 4, "ent_coef": 0.0}, 16, 300_000, "Acrobot-v1"),
+    "ars": ("sb3_contrib", "ARS", {"n_delta": 2}, 1, 50_000, "CartPole-v1"),
 }
+POLICIES = {"ars": "LinearPolicy"}
+"""The policy class where it is not MlpPolicy."""
 DERIVED = {"dueling": "dqn"}
 """Agents rebuilt from a trained one (same function, another architecture and format)."""
 Q_NETWORKS = {"dueling"}
@@ -96,7 +101,7 @@ def train(name: str, out: Path) -> float:
             return True
 
     cls = getattr(importlib.import_module(package), algorithm)
-    model = cls("MlpPolicy", make_vec_env(env_name, n_envs=envs, seed=0), seed=0, verbose=0, **options)
+    model = cls(POLICIES.get(name, "MlpPolicy"), make_vec_env(env_name, n_envs=envs, seed=0), seed=0, verbose=0, **options)
     keeper = KeepBest()
     model.learn(steps, callback=keeper)
     return keeper.best
@@ -168,7 +173,7 @@ def describe(name: str) -> tuple[str, int]:
     if name in DERIVED:
         return f"{DERIVED[name]}'s Q-function as a dueling TorchScript net", describe(DERIVED[name])[1]
     package, algorithm, _, _, steps, _ = AGENTS[name]
-    return f"{package}.{algorithm}", steps
+    return f"{package}.{algorithm}" + (f" ({POLICIES[name]})" if name in POLICIES else ""), steps
 
 
 def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> dict:
@@ -208,7 +213,7 @@ def report(r: dict) -> str:
         "# Agents that are not examples: trained here, wrapped with every default",
         "",
         "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
-        "algorithm, best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
+        "algorithm; the ARS sb3-contrib's defaults with n_delta 2; best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
         "prototypes, several per action for value-based agents), again with one `class_mean` prototype per action (the paper's choice), "
         "and each value-based agent also with init's first prototype per action only. "
         "Confidence percentile: the share of visited states where the black box chose the prototype's action whose "

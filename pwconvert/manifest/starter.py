@@ -5,8 +5,9 @@ VALUE_BASED_PROTOTYPES each for a value-based agent, whose near-tied action valu
 only part of its own states (benchmarks/bench_dagger.py, case dqn-4); with `--propose`, an action the black box rarely
 or never takes gets no more of them than it has candidates that show it chosen (one where none does). Each continuous
 action dimension gets a +1 and a -1 prototype chosen with `ideal` (the states where the black box pushes that
-dimension to its upper and to its lower bound), with the matching signs in W'. Action and feature names come from the environment where it has them
-(`get_action_meanings()`, as Atari offers), else from a table of common environments, else "action i".
+dimension to its upper and to its lower bound), with the matching signs in W'. Action and feature names come from the
+environment where it has them (`get_action_meanings()`, as Atari offers), else from a table of common environments,
+else "action i".
 """
 
 from __future__ import annotations
