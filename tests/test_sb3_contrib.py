@@ -125,11 +125,11 @@ def test_trpo_reproduces_predict(contrib_zoo) -> None:
     _check_reproduces(black_box, model, env_id)
 
 
-# name: (head, latent size, squash, post-processing)
+# name: (policy, head, latent size, squash, post-processing)
 ARS = {
-    "ars-linear": ("action_net.0", 4, "identity", "argmax"),
-    "ars-mlp": ("action_net.4", 16, "tanh", "tanh, unscale to bounds"),
-    "ars-mlp-discrete": ("action_net.2", 16, "identity", "argmax"),
+    "ars-linear": ("LinearPolicy", "action_net.0", 4, "identity", "argmax"),
+    "ars-mlp": ("MlpPolicy", "action_net.4", 16, "tanh", "tanh, unscale to bounds"),
+    "ars-mlp-discrete": ("MlpPolicy", "action_net.2", 16, "identity", "argmax"),
 }
 
 
@@ -139,8 +139,8 @@ def test_ars_reproduces_predict(name: str, contrib_zoo) -> None:
     observation, _ = _spaces(env_id)
     black_box = load_black_box(path, AgentSpec(), observation)
     assert black_box.format == "sb3" and black_box.details["algorithm"] == "ARS"
-    head, latent_size, squash, post = ARS[name]
-    assert (black_box.head.name, black_box.latent_size, black_box.squash, black_box.details["postprocessing"]) == (head, latent_size, squash, post)
+    described = (black_box.details["policy"], black_box.head.name, black_box.latent_size, black_box.squash, black_box.details["postprocessing"])
+    assert described == ARS[name]
     _check_reproduces(black_box, model, env_id)
 
 

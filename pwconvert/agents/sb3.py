@@ -161,12 +161,15 @@ def _policy_options(data: dict[str, Any], family: str, path: Path) -> tuple[type
     return activation, bool(kwargs.get("normalize_images", True)), bool(kwargs.get("squash_output", _squashes_by_default(data, family)))
 
 
+def _linear_ars(data: dict[str, Any]) -> bool:
+    """Whether the policy class is ARS's linear policy (named in its readable `__init__` field)."""
+    init = re.search(r"function (\w+)\.__init__", str(_readable(data, "policy_class").get("__init__", "")))
+    return init is not None and init.group(1) == "ARSLinearPolicy"
+
+
 def _squashes_by_default(data: dict[str, Any], family: str) -> bool:
     """ARS's MLP policy (ARSPolicy) squashes Box actions unless told otherwise; its linear policy and the rest do not."""
-    if family != "ARS":
-        return False
-    init = re.search(r"function (\w+)\.__init__", str(_readable(data, "policy_class").get("__init__", "")))
-    return init is None or init.group(1) != "ARSLinearPolicy"
+    return family == "ARS" and not _linear_ars(data)
 
 
 class Preprocess(nn.Module):
@@ -366,6 +369,8 @@ class Rebuilt:
     preprocess: Preprocess
     cnn: bool
     n_quantiles: int | None = None  # QR-DQN: the quantiles folded into the head
+    policy: str = "MlpPolicy"
+    """The policy's name as SB3 offers it: MlpPolicy, CnnPolicy (NatureCNN) or ARS's LinearPolicy."""
 
 
 def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormalize: Path | None = None) -> Rebuilt:
@@ -403,7 +408,8 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     if problems.missing_keys:
         raise AgentError(f"{path}: policy.pth lacks {problems.missing_keys[:4]} for a {family} policy (SB3 {version}).")
     cnn = any(".cnn.0.weight" in k for k in state)
-    return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn, n_quantiles)
+    policy = "CnnPolicy (NatureCNN)" if cnn else "LinearPolicy" if family == "ARS" and _linear_ars(data) else "MlpPolicy"
+    return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn, n_quantiles, policy)
 
 
 def load_sb3(request: LoadRequest) -> BlackBox:
@@ -416,7 +422,7 @@ def load_sb3(request: LoadRequest) -> BlackBox:
     details = {
         "algorithm": built.family,
         "sb3_version": built.version,
-        "policy": "CnnPolicy (NatureCNN)" if built.cnn else "MlpPolicy",
+        "policy": built.policy,
         "activation": built.activation.__name__,
         "preprocessing": ", ".join(step for step, on in steps if on) or "none",
         "postprocessing": "argmax" if built.declared_act.discrete else ("tanh, unscale to bounds" if squash == "tanh" else "clip to bounds"),
