@@ -6,11 +6,12 @@ The factory, its kwargs, its source file and that file's sha256 are recorded in 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +50,7 @@ def _import_factory_module(module_name: str, base_dir: Path | None, where: str) 
     if beside is not None and cached is not None and Path(getattr(cached, "__file__", "") or "").resolve() != beside:
         for name in [n for n in sys.modules if n == module_name or n.startswith(module_name + ".")]:
             del sys.modules[name]
-    added = base_dir is not None and str(base_dir) not in sys.path
-    if added:
-        sys.path.insert(0, str(base_dir))
-    try:
+    with on_sys_path([str(base_dir)] if base_dir is not None else []):
         importlib.invalidate_caches()
         try:
             return importlib.import_module(module_name)
@@ -70,9 +68,19 @@ def _import_factory_module(module_name: str, base_dir: Path | None, where: str) 
             ) from exc
         except Exception as exc:  # noqa: BLE001 - user code: SyntaxError, ImportError, anything at import time
             raise AgentError(f"{where}: importing the module '{module_name}' failed: {type(exc).__name__}: {last_line(exc)}.") from exc
+
+
+@contextlib.contextmanager
+def on_sys_path(folders: list[str]) -> Iterator[None]:
+    """`folders` first on sys.path for the block (user code beside a manifest or checkpoint); what was imported from
+    them stays imported."""
+    added = [f for f in folders if f not in sys.path]
+    sys.path[:0] = added
+    try:
+        yield
     finally:
-        if added:
-            sys.path.remove(str(base_dir))
+        for folder in added:
+            sys.path.remove(folder)
 
 
 def _import_root(source: Path | None, module_name: str) -> str | None:

@@ -7,13 +7,11 @@ unpickled, so it is loaded only with `trust=True` (the CLI's --trust-checkpoint)
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import pickle
-import sys
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +20,7 @@ import torch
 
 from pwconvert.agents.batchnorm import batchnorm_layers, per_state_module, per_state_problem, train_mode_twin
 from pwconvert.agents.blackbox import BlackBox, split_agent
-from pwconvert.agents.factory import build_with_factory, last_line
+from pwconvert.agents.factory import build_with_factory, last_line, on_sys_path
 from pwconvert.agents.formats import LoadRequest
 from pwconvert.agents.torch_onnx import export_module
 from pwconvert.errors import AgentError
@@ -63,18 +61,6 @@ def _pickled_class_module(path: Path) -> str:
     return str(getattr(obj, "pickled_module", "")) if isinstance(obj, Inert) else ""
 
 
-@contextlib.contextmanager
-def _on_path(folders: list[str]) -> Iterator[None]:
-    """`folders` first on sys.path for the block; the modules imported from them stay imported."""
-    added = [f for f in folders if f not in sys.path]
-    sys.path[:0] = added
-    try:
-        yield
-    finally:
-        for folder in added:
-            sys.path.remove(folder)
-
-
 def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: dict[str, Any] | None = None) -> torch.nn.Module:
     """A `torch.save` file: a state dict (with agent.factory), or a whole module (only with `trust`).
 
@@ -97,7 +83,7 @@ def load_torch_module(path: Path, spec: AgentSpec, trust: bool, factory_record: 
             ) from exc
         searched = list(dict.fromkeys(str(d.resolve()) for d in (spec.base_dir, path.parent) if d is not None))
         try:
-            with _on_path(searched):  # the class's module, as a factory's, may sit beside the manifest or the checkpoint
+            with on_sys_path(searched):  # the class's module, as a factory's, may sit beside the manifest or the checkpoint
                 obj = torch.load(path, map_location="cpu", weights_only=False)  # trusted by the user's explicit flag
         except (ModuleNotFoundError, AttributeError) as exc:
             raise AgentError(
