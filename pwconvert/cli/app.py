@@ -199,17 +199,19 @@ def evaluate(
     record: Annotated[bool, typer.Option(help="Store the result in the bundle's metrics (re-hashed).")] = True,
     trust_checkpoint: Annotated[bool, typer.Option("--trust-checkpoint", help="Allow unpickling the --agent file.")] = False,
     vecnormalize: Annotated[Path | None, typer.Option(help="The --agent's VecNormalize.save() file.")] = None,
+    attribute: Annotated[bool, typer.Option("--attribute", help="Split the reward difference at each episode's first action that is not the black box's: what the black box itself returns after that action, and what the bundle's later play adds (needs --agent and discrete actions; replays the differing episodes).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Reward of the bundle's ONNX policy (and, with --agent, of the black box on the same seeds) and fidelity."""
     import json
 
-    from pwconvert.explain.card import difference_text
+    from pwconvert.explain.card import attribution_rows, difference_text
     from pwconvert.pipeline.evaluate import RECORDED, evaluate_bundle
 
     _check_bundle(bundle)
     _check_agent_option(agent)
-    result = _run(lambda: evaluate_bundle(bundle, agent, episodes, seed, trust_checkpoint, vecnormalize, record, show_progress=_show_progress(progress and not as_json), epsilon=epsilon))
+    result = _run(lambda: evaluate_bundle(bundle, agent, episodes, seed, trust_checkpoint, vecnormalize, record, show_progress=_show_progress(progress and not as_json), epsilon=epsilon,
+                                         attribute=attribute))
     if record:  # on stderr, so that --json's stdout stays one JSON document
         err.print(f"updated {bundle}: {RECORDED} (--no-record leaves the bundle untouched)", highlight=False, soft_wrap=True, markup=False)
     if as_json:
@@ -223,6 +225,9 @@ def evaluate(
     if "black_box_reward" in result:
         table.add_row("reward, black box (same seeds)", f"{result['black_box_reward']['mean']:.2f} ± {result['black_box_reward']['se']:.2f}")
         table.add_row("reward minus black box (paired by seed)", difference_text(result.get("reward_difference")))
+        if "reward_attribution" in result:
+            for name, value in attribution_rows(result["reward_attribution"]):
+                table.add_row(name, value)
         fid = result["fidelity"]
         table.add_row(f"{fid['metric']} vs black box, visited states", f"{100 * fid['value']:.2f}%" if fid["metric"] == "accuracy" else f"{fid['value']:.4g}")
     if result["unfamiliar_rate"] is not None:

@@ -26,6 +26,18 @@ def difference_text(stats: dict[str, Any] | None) -> str:
     return f"{stats['mean']:+.2f} ± {stats['se']:.2f} ({stats['episodes']} paired episodes)"
 
 
+def attribution_rows(attribution: dict[str, Any]) -> list[tuple[str, str]]:
+    """(measure, value) rows of a reward attribution (pipeline.attribution), for the CLI's table and the card."""
+    if "unavailable" in attribution:
+        return [("reward difference attributed", f"unavailable: {attribution['unavailable']}")]
+    first, later = attribution["first_difference"], attribution["later_play"]
+    return [
+        ("of it: the black box's own play after the first different action",
+         f"{first['mean']:+.2f} ± {first['se']:.2f} ({attribution['differing']} of {attribution['episodes']} episodes differ)"),
+        ("of it: the bundle's later play", f"{later['mean']:+.2f} ± {later['se']:.2f}"),
+    ]
+
+
 def fidelity_text(value: float | None, metric: str) -> str:
     if value is None:
         return "n/a"
@@ -104,6 +116,8 @@ def render_model_card(meta: dict[str, Any]) -> str:
             if "reward_difference" in latest:
                 line += f" (paired by seed, this bundle minus the black box: {difference_text(latest['reward_difference'])})"
             line += f"; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
+            if "reward_attribution" in latest:
+                line += "; " + "; ".join(f"{name} {value}" for name, value in attribution_rows(latest["reward_attribution"]))
         lines += ["", line + "."]
     familiarity = meta.get("familiarity")
     if familiarity:

@@ -32,6 +32,7 @@ import numpy as np
 
 from pwconvert.manifest import EnvSpec
 from pwconvert.pipeline.envpool import PIXELS, SlotFailure, env_pool
+from pwconvert.pipeline.envs import make_env
 from pwconvert.pipeline.leftovers import interrupts_held, remove_leftovers
 from pwconvert.progress import Progress
 from pwconvert.spaces import ActionSpace
@@ -211,7 +212,7 @@ class _Slot:
     rng: np.random.Generator | None = None  # the episode's exploration draws
 
 
-def _explorer(space: Any) -> Callable[[np.random.Generator], Any]:
+def explorer(space: Any) -> Callable[[np.random.Generator], Any]:
     """A uniform random action of a gymnasium Discrete or Box space, drawn from the given generator."""
     from gymnasium import spaces
 
@@ -254,7 +255,7 @@ def run_episodes(
 def _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, epsilon) -> Trajectories:
     """run_episodes' loop on the pool's environments."""
     slots = [_Slot(i) for i in range(width)]
-    explore = _explorer(pool.action_space) if epsilon > 0 else None
+    explore = explorer(pool.action_space) if epsilon > 0 else None
     rows: dict[str, list[np.ndarray]] = {"actions": [], "episode": [], "step": [], "executed": [], "explored": [], "rewards": []}
     store = ObsStore() if keep_obs else None
     extras: dict[str, list[np.ndarray]] = {}
@@ -357,6 +358,37 @@ def _run(spec, pool, policy, seed, episodes, steps, width, progress, keep_obs, e
         final_obs=np.stack(final) if keep_obs else None,
         episode_terminated=np.array(terminated_at, bool),
     )
+
+
+def continue_episode(spec: EnvSpec, policy: Policy, seed: int, prefix: np.ndarray, epsilon: float = 0.0) -> tuple[float, np.ndarray]:
+    """One episode reset with `seed` whose first len(prefix) steps execute `prefix`, after which `policy` acts, with
+    the exploration draws run_episodes makes for that seed (drawn on the prefix steps too, so the streams stay
+    aligned). Returns (the episode's return, the prefix steps' rewards): the rewards let the caller check that the
+    replay repeated a recorded episode. One environment, one state per policy call."""
+    from gymnasium import spaces as gym_spaces
+
+    env = make_env(spec)
+    try:
+        explore = explorer(env.action_space) if epsilon > 0 else None
+        discrete = isinstance(env.action_space, gym_spaces.Discrete)
+        rng = np.random.default_rng([EXPLORATION_STREAM, seed]) if explore is not None else None
+        obs, _ = env.reset(seed=int(seed))
+        total, rewards, t, done = 0.0, [], 0, False
+        while not done:
+            draw = (rng.random(), explore(rng)) if rng is not None else None
+            if t < len(prefix):
+                action = prefix[t]
+            else:
+                action = policy(np.asarray(obs)[None])[0][0]
+                if draw is not None and draw[0] < epsilon:
+                    action = draw[1]
+            obs, reward, terminated, truncated, _ = env.step(int(action) if discrete else np.asarray(action))
+            if t < len(prefix):
+                rewards.append(float(reward))
+            total, t, done = total + float(reward), t + 1, terminated or truncated
+        return total, np.array(rewards, np.float64)
+    finally:
+        env.close()
 
 
 def random_policy(action_space: ActionSpace, seed: int) -> Policy:

@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from pwconvert.errors import BundleError
 from pwconvert.manifest import AgentSpec, EnvSpec
+from pwconvert.pipeline.attribution import attribute_rewards
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
 from pwconvert.pipeline.package import refresh
 from pwconvert.progress import Progress, status
@@ -43,11 +45,14 @@ def evaluate_bundle(
     show_progress: bool = False,
     epsilon: float | None = None,
     processes: int | None = None,
+    attribute: bool = False,
 ) -> dict[str, Any]:
     """The evaluation (schemas/evaluation.schema.json); with `record`, also stored as the bundle's metrics.evaluate.
 
     `epsilon` None: the exploration wrap evaluated the bundle with (0 for a bundle that records none). `processes`:
-    worker processes stepping the environments (None: every core for pixel observations; the numbers are the same)."""
+    worker processes stepping the environments (None: every core for pixel observations; the numbers are the same).
+    `attribute` (with `agent`, discrete actions): split the reward difference at each episode's first different
+    action (pipeline.attribution)."""
     path = Path(path)
     bundle = Bundle.load(path)
     if epsilon is None:
@@ -59,12 +64,21 @@ def evaluate_bundle(
         out = bundle.run(obs)
         return out["action"], {"familiarity": out["familiarity"]}
 
-    black_box = None
+    if attribute and agent is None:
+        raise BundleError(f"{path}: attributing the reward difference replays the black box, so it needs --agent.")
+    if attribute and not bundle.action_space.discrete:
+        raise BundleError(f"{path}: attributing the reward difference needs discrete actions: this bundle acts in a continuous space, "
+                          "where no action is exactly the black box's, so no episode has a first different action. Leave out --attribute.")
+    black_box = theirs_policy = None
     if agent is not None:
         with status("loading the agent", show_progress):
             black_box = _black_box(Path(agent), bundle, trust, vecnormalize)
-    if black_box is not None:
-        policy = labelled(policy, black_box, black_box.action_map(bundle.action_space))
+        actions = black_box.action_map(bundle.action_space)
+
+        def theirs_policy(obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+            return black_box.act(obs, actions)
+
+        policy = labelled(policy, black_box, actions)
     with Progress("evaluating", total=episodes * (2 if agent else 1), enabled=show_progress) as bar:
         ours = run_episodes(env, policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False, epsilon=epsilon, processes=processes)
         result: dict[str, Any] = {
@@ -78,8 +92,13 @@ def evaluate_bundle(
             "bundle_reward": _rewards(ours),
             "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)) if threshold is not None else None,
         }
-        if black_box is not None:
-            result.update(_against_black_box(Path(agent), black_box, bundle, env, ours, seed, episodes, bar, epsilon, processes))
+        if theirs_policy is not None:
+            theirs = run_episodes(env, theirs_policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False,
+                                  epsilon=epsilon, processes=processes)
+            result.update(_against_black_box(Path(agent), bundle, ours, theirs))
+    if attribute:  # after the evaluation's bar: one live display at a time
+        with Progress("replaying", total=episodes, enabled=show_progress) as replaying:
+            result["reward_attribution"] = attribute_rewards(env, theirs_policy, ours, theirs, replaying)
     if record:
         meta = dict(bundle.meta)
         meta["metrics"] = {**meta["metrics"], "evaluate": result}
@@ -101,13 +120,8 @@ def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Pat
     return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize, env=EnvSpec.from_json(bundle.meta["env"]))
 
 
-def _against_black_box(
-    agent: Path, black_box, bundle: Bundle, env: EnvSpec, ours: Trajectories, seed: int, episodes: int, bar: Progress, epsilon: float = 0.0,
-    processes: int | None = None,
-) -> dict[str, Any]:
-    actions = black_box.action_map(bundle.action_space)
-    theirs = run_episodes(env, lambda obs: black_box.act(obs, actions), seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False,
-                          epsilon=epsilon, processes=processes)
+def _against_black_box(agent: Path, bundle: Bundle, ours: Trajectories, theirs: Trajectories) -> dict[str, Any]:
+    """The black box's file, its reward on the bundle's seeds, the paired difference, and the bundle's fidelity."""
     metric = "accuracy" if bundle.action_space.discrete else "mse"
     digest = sha256_file(agent)
     return {
