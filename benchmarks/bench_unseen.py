@@ -180,6 +180,7 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     import yaml
 
     from pwconvert.manifest.starter import starter_manifest
+    from pwconvert.pipeline.evaluate import evaluate_bundle
     from pwconvert.pipeline.wrap import wrap
 
     what, steps = describe(name)
@@ -204,8 +205,20 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
             "fidelity": meta["metrics"]["fidelity"], "evaluation": meta["metrics"]["evaluation"], "dagger": meta["metrics"]["dagger"],
             "seconds": sum(wrapped.timings.values()), "training": {k: meta["training"][k] for k in ("epochs_run", "stopped", "prototype_size")},
             "prototypes": [{k: p[k] for k in ("name", "selection", "episode", "step", "confidence_percentile", "warnings")} for p in meta["prototypes"]],
+            # wrap's own evaluation episodes again (evaluate's defaults), the reward difference split at each episode's first different action
+            "reward_attribution": evaluate_bundle(wrapped.bundle, agent, record=False, attribute=True)["reward_attribution"],
         }
     return result
+
+
+def _split_text(attribution: dict | None) -> str:
+    if attribution is None:
+        return "not measured"
+    if "unavailable" in attribution:
+        return f"unavailable: {attribution['unavailable']}"
+    first, later = attribution["first_difference"], attribution["later_play"]
+    return (f"first different action {first['mean']:+.1f} ± {first['se']:.1f}; later play {later['mean']:+.1f} ± {later['se']:.1f} "
+            f"({attribution['differing']} of {attribution['episodes']} episodes differ)")
 
 
 def report(r: dict) -> str:
@@ -221,10 +234,13 @@ def report(r: dict) -> str:
         "distinct texts wrap printed about prototypes (near-identical states, neighbouring steps, an unsure or "
         "disagreeing black box). Near-tie: the share of visited states where the black box values the "
         "wrapper's action within 1% of its best (value-based agents only). The dueling net is the DQN's function: it tests "
-        "the format and `agent.latent`, not another agent's behaviour.",
+        "the format and `agent.latent`, not another agent's behaviour. Reward difference split (`pwconvert evaluate --attribute` on wrap's "
+        "30 evaluation episodes): the wrapper's return minus the black box's, paired by seed, as the sum of what the black box itself returns "
+        "after replaying the wrapper's episode through its first action that is not the black box's (\"first different action\") and what "
+        "the wrapper's play after that adds (\"later play\"); means with standard errors; not measured for agents measured before it existed.",
         "",
-        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | least confidence percentile at a prototype | wrap's prototype warnings | DAgger rounds | wrap time |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | reward difference, split | least confidence percentile at a prototype | wrap's prototype warnings | DAgger rounds | wrap time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, a in r["agents"].items():
         for label, w in a["wraps"].items():
@@ -236,6 +252,7 @@ def report(r: dict) -> str:
                 f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
                 f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
                 f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "
+                f"{_split_text(w.get('reward_attribution'))} | "
                 f"{100 * min(p['confidence_percentile'] for p in w['prototypes']):.1f}% | {len({t for p in w['prototypes'] for t in p['warnings']})} | "
                 f"{rounds} (kept {w['dagger']['kept_round']}) | {w['seconds']:.0f} s |"
             )

@@ -198,6 +198,12 @@ def outside_bound(wrap: str) -> Calc:
     return Calc(check, (J(UNSEEN, f"{wrap}/evaluation/pwnet/mean"), J(UNSEEN, f"{wrap}/evaluation/black_box/mean")))
 
 
+def costliest(wrap: str) -> Calc:
+    """The differing episode of a wrap's reward attribution where the first different action cost the black box most."""
+    return Calc(lambda episodes: min(episodes, key=lambda e: e["black_box_after"] - e["black_box_return"]),
+                (J(UNSEEN, f"{wrap}/reward_attribution/per_episode"),))
+
+
 def least_confidence(wrap: str) -> Calc:
     """The black box's confidence percentile at a wrap's least sure prototype (bench_unseen records each one's)."""
     return Calc(lambda protos: min(p["confidence_percentile"] for p in protos), (J(UNSEEN, f"{wrap}/prototypes"),))
@@ -420,6 +426,14 @@ FIGURES: list[Figure] = [
       J(UNSEEN, f"{ACROBOT_DQN_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/fidelity/on_policy"),
       outside_bound(ACROBOT_PPO_INIT), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/episodes"),
       J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/se")),
+    F("`pwconvert evaluate --attribute` splits that gap: {:.1f} ± {:.1f} is what the agent itself returns after the wrapper's first different "
+      "action (the episode replayed through it, then the agent drives), and {:.1f} ± {:.1f} is the wrapper's later play; {} of the {} episodes "
+      "differ. In the worst of them the first different action comes where the agent's logits for its own action and the wrapper's differ by "
+      "{:.3f}, and after it the agent itself scores {:.0f} where its own path scores {:.0f}.",
+      *(J(UNSEEN, f"{ACROBOT_PPO_INIT}/reward_attribution/{part}/{k}") for part in ("first_difference", "later_play") for k in ("mean", "se")),
+      J(UNSEEN, f"{ACROBOT_PPO_INIT}/reward_attribution/differing"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/reward_attribution/episodes"),
+      Calc(lambda e: e["black_box_outputs"][e["black_box_action"]] - e["black_box_outputs"][e["bundle_action"]], (costliest(ACROBOT_PPO_INIT),)),
+      Calc(lambda e: e["black_box_after"], (costliest(ACROBOT_PPO_INIT),)), Calc(lambda e: e["black_box_return"], (costliest(ACROBOT_PPO_INIT),))),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),
