@@ -57,6 +57,7 @@ the best action value at least the second with exact agreement at least the thir
 
 
 def _seed(data, seed: int, black_box) -> dict:
+    from pwconvert.pipeline.attribution import attribute_rewards
     from pwconvert.pipeline.dagger import dagger, wrapper_policy
 
     manifest = replace(data.manifest, training=replace(data.manifest.training, seed=seed))
@@ -64,10 +65,12 @@ def _seed(data, seed: int, black_box) -> dict:
     rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, manifest, data.black_box, data.actions,
                     agent_values=data.agent_values)
     driven = long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data.manifest)
+    evaluation, theirs = _first(driven, EPISODES), _first(black_box, EPISODES)
+    split = attribute_rewards(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), evaluation, theirs) if data.actions.space.discrete else None
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
             "training": rounds.trained.fidelity["train"],
             "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
-            "on_policy": _scored(data, _first(driven, EPISODES), _first(black_box, EPISODES)), "long_run": _scored(data, driven, black_box)}
+            "on_policy": _scored(data, evaluation, theirs), "long_run": _scored(data, driven, black_box), "reward_attribution": split}
 
 
 def long_run(policy, manifest):
@@ -85,7 +88,9 @@ def within_bound(reward: dict, black_box: dict) -> bool:
 def _first(visited, episodes: int):
     """The first `episodes` episodes of a run (rows are ordered by episode)."""
     rows = visited.episode < episodes
-    return replace(visited, actions=visited.actions[rows], episode=visited.episode[rows], step=visited.step[rows],
+    cut = lambda array: None if array is None else array[rows]  # noqa: E731
+    return replace(visited, actions=visited.actions[rows], episode=visited.episode[rows], step=visited.step[rows], rewards=cut(visited.rewards),
+                   executed=cut(visited.executed), explored=cut(visited.explored),
                    extras={key: value[rows] for key, value in visited.extras.items()}, episode_seeds=visited.episode_seeds[:episodes],
                    episode_returns=visited.episode_returns[:episodes], episode_lengths=visited.episode_lengths[:episodes],
                    episode_complete=visited.episode_complete[:episodes])
@@ -154,6 +159,16 @@ def _difference(stats: dict | None) -> str:
     return "n/a" if stats is None else f"{stats['mean']:+.1f} ± {stats['se']:.1f}"
 
 
+def _split(attribution: dict | str | None) -> str:
+    """A reward attribution (pipeline.attribution) as `first + later (n of N differ)`."""
+    if attribution is None or isinstance(attribution, str):
+        return attribution or "-"
+    if "unavailable" in attribution:
+        return f"unavailable: {attribution['unavailable']}"
+    first, later = attribution["first_difference"], attribution["later_play"]
+    return f"first different action {_difference(first)}; later play {_difference(later)} ({attribution['differing']} of {attribution['episodes']} differ)"
+
+
 def report(r: dict) -> str:
     lines = [
         "# DAgger over training seeds: how much one wrap's headline varies",
@@ -163,7 +178,10 @@ def report(r: dict) -> str:
         f"then drives the {r['episodes']} evaluation episodes, beside the black box on the same seeds, and goes on to {r['long_run']} "
         f"episodes in all (the black box too). A reward meets the bound when it is at least {100 * (1 - REWARD_BOUND):.0f}% of the black "
         f"box's mean over the same episodes. Rewards are means with their standard errors; \"minus the black box\" is the wrapper's return "
-        "less the black box's, paired by seed, with the standard error of that paired mean. \"The bar\" is the issue's: on-policy "
+        "less the black box's, paired by seed, with the standard error of that paired mean; over the evaluation episodes it is split "
+        "(`pwconvert evaluate --attribute`, pipeline.attribution) into what the black box itself returns after replaying the wrapper's episode "
+        "through its first action that is not the black box's (\"first different action\") and what the wrapper's play after that adds "
+        "(\"later play\"); \"not measured\": a case measured before the split existed. \"The bar\" is the issue's: on-policy "
         f"agreement at least {POLICY_BAR:.0%} for a policy agent; for a value-based one at least {VALUE_BAR[0]:.0%}, or at least "
         f"{VALUE_BAR[1]:.0%} within 1% of the best action value with exact agreement at least {VALUE_BAR[2]:.0%}; and the reward over the "
         f"{r['episodes']} evaluation episodes within the bound.",
@@ -176,13 +194,14 @@ def report(r: dict) -> str:
                   f"Black box: reward {_reward(c['black_box_reward'])} over the {r['episodes']} evaluation episodes, "
                   f"{_reward(c['black_box_long_run'])} over {r['long_run']}.", "",
                   f"| training seed | kept round of rounds run | training / held-out accuracy | on-policy accuracy | within 1% of best value | reward ({r['episodes']}) "
-                  f"| minus the black box | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time | meets the bar |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f"| minus the black box | of it | within 5% | reward ({r['long_run']}) | minus the black box | within 5% | training time | meets the bar |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in c["seeds"]:
             score, long = s["on_policy"], s["long_run"]
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['training'])} / {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
-                         f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {'yes' if s['within_bound'] else 'no'} | "
+                         f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {_split(s.get('reward_attribution', 'not measured'))} | "
+                         f"{'yes' if s['within_bound'] else 'no'} | "
                          f"{_reward(long['reward'])} | {_difference(long['reward_difference'])} | {'yes' if s['long_run_within_bound'] else 'no'} | "
                          f"{s['seconds']:.1f} s | {'yes' if s['meets_bar'] else 'no'} |")
         spread = c["over_seeds"]

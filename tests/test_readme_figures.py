@@ -198,6 +198,11 @@ def outside_bound(wrap: str) -> Calc:
     return Calc(check, (J(UNSEEN, f"{wrap}/evaluation/pwnet/mean"), J(UNSEEN, f"{wrap}/evaluation/black_box/mean")))
 
 
+def only(values: list) -> object:
+    """The single item of a list README speaks of as one (the list itself, to fail the comparison, otherwise)."""
+    return values[0] if len(values) == 1 else values
+
+
 def costliest(wrap: str) -> Calc:
     """The differing episode of a wrap's reward attribution where the first different action cost the black box most."""
     return Calc(lambda episodes: min(episodes, key=lambda e: e["black_box_after"] - e["black_box_return"]),
@@ -399,6 +404,14 @@ FIGURES: list[Figure] = [
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/meets_bar"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
       only_if(J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/seed"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/meets_bar")), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/value"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/near_tie"),
       J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/reward/mean"), J(DAGGER, f"{DQN_EXAMPLE}/black_box_reward/mean")),
+    F("It also splits each seed's 30-episode gap at every episode's first different action (`pwconvert evaluate --attribute`): at seed {}, which "
+      "misses the reward bound, {:.1f} ± {:.1f} of its {:.1f} is the agent's own play after that action and {:.1f} ± {:.1f} the wrapper's later play, "
+      "every one of the {} episodes differing.",
+      Calc(lambda seeds: only([s["seed"] for s in seeds if not s["within_bound"]]), (J(DAGGER, f"{DQN_EXAMPLE}/seeds"),)),
+      *(J(DAGGER, f"{DQN_EXAMPLE}/seeds/seed=1/{path}") for path in ("reward_attribution/first_difference/mean", "reward_attribution/first_difference/se",
+                                                                     "on_policy/reward_difference/mean", "reward_attribution/later_play/mean",
+                                                                     "reward_attribution/later_play/se")),
+      Calc(lambda a: a["episodes"] if a["differing"] == a["episodes"] else f"{a['differing']} of {a['episodes']}", (J(DAGGER, f"{DQN_EXAMPLE}/seeds/seed=1/reward_attribution"),))),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}; "
       "with init's first prototype per action only, {:.2%} and {:.1f}.",
       J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
