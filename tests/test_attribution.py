@@ -81,8 +81,21 @@ def test_the_cli_splits_the_difference_records_it_and_needs_the_black_box(bundle
     assert result.exit_code == 0, result.output
     evaluation = json.loads(result.stdout)  # the "updated" line goes to stderr
     assert schema_errors(evaluation, "evaluation") == [] and evaluation["reward_attribution"]["episodes"] == 3
-    assert "the bundle's later play" in (bundle_copy / "README.md").read_text()
+    assert "the bundle's later play" in (bundle_copy / "README.md").read_text()  # the card says it
     report = validate_bundle(bundle_copy)  # bundle.json's metrics.evaluate, attribution included, is by its schema
     assert report.passed, report.text()
     missing = runner.invoke(app, ["evaluate", str(bundle_copy), "--attribute", "--no-record"])
     assert missing.exit_code == 2 and "needs --agent" in missing.output and "Traceback" not in missing.output
+
+
+def test_wrap_points_to_the_split_only_under_a_gap_beyond_five_percent_with_discrete_actions() -> None:
+    def evaluation(ours: float, theirs: float) -> dict:
+        return {"pwnet": {"mean": ours, "se": 1.0}, "black_box": {"mean": theirs, "se": 1.0}}
+
+    command = "pwconvert evaluate out/acrobot.pwnet --agent agent.zip"
+    hint = attribution.gap_hint(evaluation(-83.6, -78.8), True, command)
+    assert hint is not None and f"`{command} --attribute`" in hint
+    assert attribution.gap_hint(evaluation(-82.0, -78.8), True, command) is None  # 4% below: within the bound
+    assert attribution.gap_hint(evaluation(180.0, 240.0), True, command) is not None
+    assert attribution.gap_hint(evaluation(180.0, 240.0), False, command) is None  # continuous: no first different action
+    assert attribution.gap_hint({}, True, command) is None  # wrap evaluated nothing

@@ -133,6 +133,12 @@ def wrap(
     note_written(result.bundle)
     out.print(_wrap_table(result))
     out.print(f"bundle: [bold]{result.bundle}[/]  (validated: {len(result.validation.checks)} checks passed)")
+    from pwconvert.pipeline.attribution import gap_hint
+
+    evaluate = f"pwconvert evaluate {result.bundle} --agent {agent}" + (" --trust-checkpoint" if trust_checkpoint else "") + (f" --vecnormalize {vecnormalize}" if vecnormalize else "")
+    hint = gap_hint(result.evaluation or {}, result.metric == "accuracy", evaluate)
+    if hint:
+        out.print(hint, highlight=False, markup=False, soft_wrap=True)
 
 
 def _wrap_table(result: Any) -> Table:

@@ -38,6 +38,17 @@ def attribution_rows(attribution: dict[str, Any]) -> list[tuple[str, str]]:
     ]
 
 
+def _split_text(attribution: dict[str, Any] | None) -> str:
+    """`; of it, ... is the black box's own play after ...`: the card's words for a reward attribution."""
+    if not attribution:
+        return ""
+    if "unavailable" in attribution:
+        return f"; not split at the first different action: {attribution['unavailable']}"
+    first, later = attribution["first_difference"], attribution["later_play"]
+    return (f"; of it, {first['mean']:+.2f} ± {first['se']:.2f} is the black box's own play after the bundle's first different action "
+            f"({attribution['differing']} of {attribution['episodes']} episodes differ) and {later['mean']:+.2f} ± {later['se']:.2f} the bundle's later play")
+
+
 def fidelity_text(value: float | None, metric: str) -> str:
     if value is None:
         return "n/a"
@@ -114,10 +125,8 @@ def render_model_card(meta: dict[str, Any]) -> str:
         if latest.get("black_box_reward"):
             line += f" against the black box's {score_text(latest['black_box_reward'])}"
             if "reward_difference" in latest:
-                line += f" (paired by seed, this bundle minus the black box: {difference_text(latest['reward_difference'])})"
+                line += f" (paired by seed, this bundle minus the black box: {difference_text(latest['reward_difference'])}{_split_text(latest.get('reward_attribution'))})"
             line += f"; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
-            if "reward_attribution" in latest:
-                line += "; " + "; ".join(f"{name} {value}" for name, value in attribution_rows(latest["reward_attribution"]))
         lines += ["", line + "."]
     familiarity = meta.get("familiarity")
     if familiarity:

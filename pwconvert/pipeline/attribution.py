@@ -86,3 +86,18 @@ def _mean_se(values: list[float]) -> dict[str, float]:
 def _unavailable(why: str) -> dict[str, Any]:
     return {"unavailable": why}
 
+
+
+GAP_HINT = 0.05
+"""wrap points to `evaluate --attribute` when the bundle's mean reward is this fraction of the black box's below it."""
+
+
+def gap_hint(evaluation: dict[str, Any], discrete: bool, evaluate: str) -> str | None:
+    """The line wrap prints under a reward gap it cannot explain by itself (`evaluation`: wrap's metrics.evaluation;
+    `evaluate`: the `pwconvert evaluate BUNDLE --agent AGENT ...` command that reruns it)."""
+    ours, theirs = (evaluation.get(k) or {} for k in ("pwnet", "black_box"))
+    if not discrete or "mean" not in ours or "mean" not in theirs or ours["mean"] >= theirs["mean"] - GAP_HINT * abs(theirs["mean"]):
+        return None
+    return (f"The bundle's reward is more than {GAP_HINT:.0%} below the black box's on these episodes. "
+            f"`{evaluate} --attribute` splits the gap at each episode's first action that is not "
+            "the black box's: what the black box itself returns after that one action, and what the bundle's later play adds.")
