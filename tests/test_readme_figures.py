@@ -439,6 +439,7 @@ FIGURES: list[Figure] = [
       J(UNSEEN, f"{ACROBOT_DQN_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/fidelity/on_policy"),
       outside_bound(ACROBOT_PPO_INIT), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/black_box/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/episodes"),
       J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/mean"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/evaluation/reward_difference/se")),
+    F("`wrap` prints that command when the\nbundle's mean reward is more than {:.0%} below the black box's.", Const("pwconvert/pipeline/attribution.py", "GAP_HINT")),
     F("`pwconvert evaluate --attribute` splits that gap: {:.1f} ± {:.1f} is what the agent itself returns after the wrapper's first different "
       "action (the episode replayed through it, then the agent drives), and {:.1f} ± {:.1f} is the wrapper's later play; {} of the {} episodes "
       "differ. In the worst of them the first different action comes where the agent's logits for its own action and the wrapper's differ by "
