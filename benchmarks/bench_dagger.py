@@ -35,7 +35,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from bench_fidelity import EPISODES, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
-from common import EXAMPLES, example_data, machine  # noqa: E402
+from common import EXAMPLES, example_data, machine, split_text  # noqa: E402
 
 SEEDS = 5
 LONG_RUN = 300
@@ -159,16 +159,6 @@ def _difference(stats: dict | None) -> str:
     return "n/a" if stats is None else f"{stats['mean']:+.1f} ± {stats['se']:.1f}"
 
 
-def _split(attribution: dict | str | None) -> str:
-    """A reward attribution (pipeline.attribution) as `first + later (n of N differ)`."""
-    if attribution is None or isinstance(attribution, str):
-        return attribution or "-"
-    if "unavailable" in attribution:
-        return f"unavailable: {attribution['unavailable']}"
-    first, later = attribution["first_difference"], attribution["later_play"]
-    return f"first different action {_difference(first)}; later play {_difference(later)} ({attribution['differing']} of {attribution['episodes']} differ)"
-
-
 def report(r: dict) -> str:
     lines = [
         "# DAgger over training seeds: how much one wrap's headline varies",
@@ -200,7 +190,7 @@ def report(r: dict) -> str:
             score, long = s["on_policy"], s["long_run"]
             tie = _pct(score["near_tie"]) if value_based else "-"
             lines.append(f"| {s['seed']} | {s['kept_round']} of {s['rounds'] - 1} | {_pct(s['training'])} / {_pct(s['held_out'])} | {_pct(score['value'])} | {tie} | "
-                         f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {_split(s.get('reward_attribution', 'not measured'))} | "
+                         f"{_reward(score['reward'])} | {_difference(score['reward_difference'])} | {split_text(s.get('reward_attribution'))} | "
                          f"{'yes' if s['within_bound'] else 'no'} | "
                          f"{_reward(long['reward'])} | {_difference(long['reward_difference'])} | {'yes' if s['long_run_within_bound'] else 'no'} | "
                          f"{s['seconds']:.1f} s | {'yes' if s['meets_bar'] else 'no'} |")

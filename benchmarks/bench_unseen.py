@@ -31,7 +31,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import machine  # noqa: E402
+from common import machine, split_text  # noqa: E402
 
 CHECK_EVERY = 5000
 OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "gamma": 0.99,
@@ -211,16 +211,6 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     return result
 
 
-def _split_text(attribution: dict | None) -> str:
-    if attribution is None:
-        return "not measured"
-    if "unavailable" in attribution:
-        return f"unavailable: {attribution['unavailable']}"
-    first, later = attribution["first_difference"], attribution["later_play"]
-    return (f"first different action {first['mean']:+.1f} ± {first['se']:.1f}; later play {later['mean']:+.1f} ± {later['se']:.1f} "
-            f"({attribution['differing']} of {attribution['episodes']} episodes differ)")
-
-
 def report(r: dict) -> str:
     lines = [
         "# Agents that are not examples: trained here, wrapped with every default",
@@ -252,7 +242,7 @@ def report(r: dict) -> str:
                 f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
                 f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
                 f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "
-                f"{_split_text(w.get('reward_attribution'))} | "
+                f"{split_text(w.get('reward_attribution'))} | "
                 f"{100 * min(p['confidence_percentile'] for p in w['prototypes']):.1f}% | {len({t for p in w['prototypes'] for t in p['warnings']})} | "
                 f"{rounds} (kept {w['dagger']['kept_round']}) | {w['seconds']:.0f} s |"
             )

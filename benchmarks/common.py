@@ -137,3 +137,14 @@ def paired(fa: Callable[[], object], fb: Callable[[], object], rounds: int = 150
             times[r] = (time.perf_counter() - t) / calls
     ratios = b / a
     return Paired(1e6 * float(a.min()), 1e6 * float(b.min()), float(np.median(ratios)), (float(np.quantile(ratios, 0.25)), float(np.quantile(ratios, 0.75))))
+
+
+def split_text(attribution: dict | None) -> str:
+    """A reward attribution (`pwconvert evaluate --attribute`) in a results table; "not measured" where there is none."""
+    from pwconvert.explain.card import split_figures
+
+    if attribution is None:
+        return "not measured"
+    if (figures := split_figures(attribution)) is None:
+        return f"unavailable: {attribution['unavailable']}"
+    return "first different action {}; later play {} ({})".format(*figures)

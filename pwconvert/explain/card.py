@@ -26,27 +26,31 @@ def difference_text(stats: dict[str, Any] | None) -> str:
     return f"{stats['mean']:+.2f} ± {stats['se']:.2f} ({stats['episodes']} paired episodes)"
 
 
-def attribution_rows(attribution: dict[str, Any]) -> list[tuple[str, str]]:
-    """(measure, value) rows of a reward attribution (pipeline.attribution), for the CLI's table and the card."""
+def split_figures(attribution: dict[str, Any]) -> tuple[str, str, str] | None:
+    """A reward attribution (pipeline.attribution) as text: (first different action, later play, how many episodes
+    differ); None where it is unavailable."""
     if "unavailable" in attribution:
-        return [("reward difference attributed", f"unavailable: {attribution['unavailable']}")]
+        return None
     first, later = attribution["first_difference"], attribution["later_play"]
-    return [
-        ("of it: the black box's own play after the first different action",
-         f"{first['mean']:+.2f} ± {first['se']:.2f} ({attribution['differing']} of {attribution['episodes']} episodes differ)"),
-        ("of it: the bundle's later play", f"{later['mean']:+.2f} ± {later['se']:.2f}"),
-    ]
+    return f"{first['mean']:+.2f} ± {first['se']:.2f}", f"{later['mean']:+.2f} ± {later['se']:.2f}", f"{attribution['differing']} of {attribution['episodes']} episodes differ"
+
+
+def attribution_rows(attribution: dict[str, Any]) -> list[tuple[str, str]]:
+    """(measure, value) rows of a reward attribution, for the CLI's table."""
+    if (figures := split_figures(attribution)) is None:
+        return [("reward difference attributed", f"unavailable: {attribution['unavailable']}")]
+    first, later, differ = figures
+    return [("of it: the black box's own play after the first different action", f"{first} ({differ})"), ("of it: the bundle's later play", later)]
 
 
 def _split_text(attribution: dict[str, Any] | None) -> str:
     """`; of it, ... is the black box's own play after ...`: the card's words for a reward attribution."""
     if not attribution:
         return ""
-    if "unavailable" in attribution:
+    if (figures := split_figures(attribution)) is None:
         return f"; not split at the first different action: {attribution['unavailable']}"
-    first, later = attribution["first_difference"], attribution["later_play"]
-    return (f"; of it, {first['mean']:+.2f} ± {first['se']:.2f} is the black box's own play after the bundle's first different action "
-            f"({attribution['differing']} of {attribution['episodes']} episodes differ) and {later['mean']:+.2f} ± {later['se']:.2f} the bundle's later play")
+    first, later, differ = figures
+    return f"; of it, {first} is the black box's own play after the bundle's first different action ({differ}) and {later} the bundle's later play"
 
 
 def fidelity_text(value: float | None, metric: str) -> str:
