@@ -87,7 +87,6 @@ def _unavailable(why: str) -> dict[str, Any]:
     return {"unavailable": why}
 
 
-
 GAP_HINT = 0.05
 """wrap points to `evaluate --attribute` when the bundle's mean reward is this fraction of the black box's below it."""
 
