@@ -96,6 +96,6 @@ def test_wrap_points_to_the_split_only_under_a_gap_beyond_five_percent_with_disc
     hint = attribution.gap_hint(evaluation(-83.6, -78.8), True, command)
     assert hint is not None and f"`{command} --attribute`" in hint
     assert attribution.gap_hint(evaluation(-82.0, -78.8), True, command) is None  # 4% below: within the bound
-    assert attribution.gap_hint(evaluation(180.0, 240.0), True, command) is not None
+    assert f"`{command} --attribute`" in (attribution.gap_hint(evaluation(180.0, 240.0), True, command) or "")
     assert attribution.gap_hint(evaluation(180.0, 240.0), False, command) is None  # continuous: no first different action
     assert attribution.gap_hint({}, True, command) is None  # wrap evaluated nothing

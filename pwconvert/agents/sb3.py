@@ -146,8 +146,9 @@ def declared_spaces(data: dict[str, Any], path: Path) -> tuple[ObservationSpace,
     raise AgentError(f"{path}: the model's action space is {kind}; pwconvert supports Discrete and 1-D Box actions.")
 
 
-def _policy_options(data: dict[str, Any], family: str, path: Path) -> tuple[type[nn.Module], bool, bool]:
-    """(activation class, normalize_images, squash_output) from policy_kwargs' readable fields."""
+def _policy_options(data: dict[str, Any], family: str, path: Path, squashes: bool) -> tuple[type[nn.Module], bool, bool]:
+    """(activation class, normalize_images, squash_output) from policy_kwargs' readable fields; `squashes`: the
+    policy class's squash_output default."""
     kwargs = _readable(data, "policy_kwargs")
     extractor = kwargs.get("features_extractor_class")
     if extractor is not None and not any(name in str(extractor) for name in ("NatureCNN", "FlattenExtractor")):
@@ -158,18 +159,13 @@ def _policy_options(data: dict[str, Any], family: str, path: Path) -> tuple[type
         if not found or found.group(1) not in ACTIVATIONS:
             raise AgentError(f"{path}: policy activation {kwargs['activation_fn']} is not one pwconvert rebuilds ({', '.join(ACTIVATIONS)}).")
         activation = ACTIVATIONS[found.group(1)]
-    return activation, bool(kwargs.get("normalize_images", True)), bool(kwargs.get("squash_output", _squashes_by_default(data, family)))
+    return activation, bool(kwargs.get("normalize_images", True)), bool(kwargs.get("squash_output", squashes))
 
 
 def _linear_ars(data: dict[str, Any]) -> bool:
     """Whether the policy class is ARS's linear policy (named in its readable `__init__` field)."""
     init = re.search(r"function (\w+)\.__init__", str(_readable(data, "policy_class").get("__init__", "")))
     return init is not None and init.group(1) == "ARSLinearPolicy"
-
-
-def _squashes_by_default(data: dict[str, Any], family: str) -> bool:
-    """ARS's MLP policy (ARSPolicy) squashes Box actions unless told otherwise; its linear policy and the rest do not."""
-    return family == "ARS" and not _linear_ars(data)
 
 
 class Preprocess(nn.Module):
@@ -381,7 +377,9 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     if family is None:
         raise AgentError(f"{path}: policy class from '{module_name}' is not supported; pwconvert rebuilds {SUPPORTED}.")
     declared_obs, declared_act = declared_spaces(data, path)
-    activation, normalize_images, squash_output = _policy_options(data, family, path)
+    linear = family == "ARS" and _linear_ars(data)
+    # ARS's MLP policy (ARSPolicy) squashes Box actions unless told otherwise; its linear policy and the rest do not
+    activation, normalize_images, squash_output = _policy_options(data, family, path, squashes=family == "ARS" and not linear)
     if observation is not None:
         check_observation(declared_obs, observation, path, "the environment")
     env_obs = observation or declared_obs
@@ -408,7 +406,7 @@ def rebuild(path: Path, observation: ObservationSpace | None = None, vecnormaliz
     if problems.missing_keys:
         raise AgentError(f"{path}: policy.pth lacks {problems.missing_keys[:4]} for a {family} policy (SB3 {version}).")
     cnn = any(".cnn.0.weight" in k for k in state)
-    policy = "CnnPolicy (NatureCNN)" if cnn else "LinearPolicy" if family == "ARS" and _linear_ars(data) else "MlpPolicy"
+    policy = "CnnPolicy (NatureCNN)" if cnn else "LinearPolicy" if linear else "MlpPolicy"
     return Rebuilt(actor.eval(), family, version, declared_obs, declared_act, activation, squash_output, pre, cnn, n_quantiles, policy)
 
 
