@@ -180,7 +180,6 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     import yaml
 
     from pwconvert.manifest.starter import starter_manifest
-    from pwconvert.pipeline.evaluate import evaluate_bundle
     from pwconvert.pipeline.wrap import wrap
 
     what, steps = describe(name)
@@ -205,10 +204,19 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
             "fidelity": meta["metrics"]["fidelity"], "evaluation": meta["metrics"]["evaluation"], "dagger": meta["metrics"]["dagger"],
             "seconds": sum(wrapped.timings.values()), "training": {k: meta["training"][k] for k in ("epochs_run", "stopped", "prototype_size")},
             "prototypes": [{k: p[k] for k in ("name", "selection", "episode", "step", "confidence_percentile", "warnings")} for p in meta["prototypes"]],
-            # wrap's own evaluation episodes again (evaluate's defaults), the reward difference split at each episode's first different action
-            "reward_attribution": evaluate_bundle(wrapped.bundle, agent, record=False, attribute=True)["reward_attribution"],
+            "reward_attribution": _attribution(wrapped.bundle, agent, meta),
         }
     return result
+
+
+def _attribution(bundle: Path, agent: Path, meta: dict) -> dict:
+    """wrap's own evaluation episodes again (evaluate's defaults), the reward difference split at each episode's
+    first different action; continuous actions have none, so they get the reason instead."""
+    from pwconvert.pipeline.evaluate import evaluate_bundle
+
+    if meta["action_space"]["type"] != "discrete":
+        return {"unavailable": "continuous actions have no first different action"}
+    return evaluate_bundle(bundle, agent, record=False, attribute=True)["reward_attribution"]
 
 
 def report(r: dict) -> str:
