@@ -62,15 +62,29 @@ def _seed(data, seed: int, black_box) -> dict:
 
     manifest = replace(data.manifest, training=replace(data.manifest.training, seed=seed))
     first = _train(data, manifest.training)
+    wrappers = []
     rounds = dagger(first, data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, manifest, data.black_box, data.actions,
-                    agent_values=data.agent_values)
+                    agent_values=data.agent_values, on_measured=lambda _, trained: wrappers.append(trained.model))
     driven = long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data.manifest)
     evaluation, theirs = _first(driven, EPISODES), _first(black_box, EPISODES)
     split = attribute_rewards(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), evaluation, theirs) if data.actions.space.discrete else None
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
             "training": rounds.trained.fidelity["train"],
             "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
-            "on_policy": _scored(data, evaluation, theirs), "long_run": _scored(data, driven, black_box), "reward_attribution": split}
+            "on_policy": _scored(data, evaluation, theirs), "long_run": _scored(data, driven, black_box), "reward_attribution": split,
+            "every_round": [_every_round(data, model, measured, theirs) for model, measured in zip(wrappers, rounds.rounds)]}
+
+
+def _every_round(data, model, measured: dict, black_box) -> dict:
+    """A round's wrapper, kept or not: what DAgger measured on the round's own episodes, and the same wrapper on the
+    evaluation episodes beside the black box (`black_box`: its run on them), as the kept one is scored."""
+    from pwconvert.pipeline.collect import run_episodes
+    from pwconvert.pipeline.dagger import wrapper_policy
+
+    visited = run_episodes(data.manifest.env, wrapper_policy(model, data.black_box, data.actions), seed=data.manifest.evaluation.seed, episodes=EPISODES,
+                           num_envs=16, keep_obs=False)
+    return {"round": measured["round"], "measured": {key: measured[key] for key in ("value", "se", "near_tie") if key in measured},
+            "evaluation": _scored(data, visited, black_box)}
 
 
 def long_run(policy, manifest):
@@ -145,9 +159,19 @@ def over_seeds(case: dict) -> dict:
     if "near_tie" in seeds[0]["on_policy"]:
         figures["near_tie"] = [s["on_policy"]["near_tie"] for s in seeds]
     spread = {key: seed_spread(values, mean="mean") for key, values in figures.items()}
-    return {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds),
-                                                   "long_run_within_bound": sum(s["long_run_within_bound"] for s in seeds),
-                                                   "meets_bar": sum(s["meets_bar"] for s in seeds), **spread}}
+    summary = {**case, "seeds": seeds, "over_seeds": {"count": len(seeds), "within_bound": sum(s["within_bound"] for s in seeds),
+                                                      "long_run_within_bound": sum(s["long_run_within_bound"] for s in seeds),
+                                                      "meets_bar": sum(s["meets_bar"] for s in seeds), **spread}}
+    every = [r for s in seeds for r in s.get("every_round", [])]
+    if every:
+        for r in every:
+            r["within_bound"] = within_bound(r["evaluation"]["reward"], case["black_box_reward"])
+            r["meets_bar"] = r["within_bound"] and meets_agreement_bar(r["evaluation"])
+        agreeing = [r for r in every if meets_agreement_bar(r["evaluation"])]
+        differences = [r["evaluation"]["reward_difference"]["mean"] for r in agreeing]
+        summary["every_round"] = {"wrappers": len(every), "meet_agreement_bar": len(agreeing), "of_them_within_bound": sum(r["within_bound"] for r in agreeing),
+                                  "of_them_difference": {"min": min(differences), "max": max(differences)} if differences else None}
+    return summary
 
 
 def _summary(spread: dict[str, float], show) -> str:
@@ -205,8 +229,30 @@ def report(r: dict) -> str:
                     f"{_summary(spread['long_run_difference'], number)}), within 5% at {spread['long_run_within_bound']} of {spread['count']} seeds",
                     f"training time {_summary(spread['seconds'], number)} s", f"the bar met at {spread['meets_bar']} of {spread['count']} seeds"]
         lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min to max): {'; '.join(summary)}."]
+        if "every_round" in c:
+            lines += _every_round_table(c, r["episodes"], value_based)
     lines.append("")
     return "\n".join(lines)
+
+
+def _every_round_table(c: dict, episodes: int, value_based: bool) -> list[str]:
+    """Every DAgger round's wrapper (kept or not) on the evaluation episodes, and what they say about the bound."""
+    e = c["every_round"]
+    spread = "" if e["of_them_difference"] is None else (f", their reward minus the black box's from {e['of_them_difference']['min']:+.1f} to "
+                                                         f"{e['of_them_difference']['max']:+.1f}")
+    lines = ["", f"Every round's wrapper, kept or not, on the same {episodes} evaluation episodes: of {e['wrappers']} wrappers, "
+             f"{e['meet_agreement_bar']} meet the bar's agreement part, and of those {e['of_them_within_bound']} meet the reward bound{spread}. "
+             "\"DAgger measured\" is the round's own measurement on its few fresh episodes, the one that picks the kept round.", "",
+             "| training seed | round | kept | DAgger measured | on-policy accuracy | within 1% of best value | minus the black box | within 5% | meets the bar |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in c["seeds"]:
+        for r in s.get("every_round", []):
+            measured, score = r["measured"], r["evaluation"]
+            seen = _pct(measured["value"]) + (f" ({_pct(measured['near_tie'])} within 1%)" if "near_tie" in measured else "")
+            lines.append(f"| {s['seed']} | {r['round']} | {'yes' if r['round'] == s['kept_round'] else ''} | {seen} | {_pct(score['value'])} | "
+                         f"{_pct(score['near_tie']) if value_based else '-'} | {_difference(score['reward_difference'])} | "
+                         f"{'yes' if r['within_bound'] else 'no'} | {'yes' if r['meets_bar'] else 'no'} |")
+    return lines
 
 
 def main() -> None:

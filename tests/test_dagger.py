@@ -69,7 +69,8 @@ class _Visited:
         return None
 
 
-def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0, fits: list | None = None):
+def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0, fits: list | None = None,
+                     on_measured=None):
     """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se.
     `fits` collects each retraining's (latents, agent_values)."""
     import pwconvert.pipeline.dagger as dagger_module
@@ -91,13 +92,20 @@ def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], pa
     splits = Splits(np.arange(4), np.arange(4, 6), np.arange(6, 8), "episode")
     actions = SimpleNamespace(normalized=lambda x: x, space=None)
     return dagger_module.dagger(first, np.zeros((2, 3)), np.eye(2), (), np.zeros((8, 3), np.float32), np.zeros(8, np.int64), splits,
-                                manifest, SimpleNamespace(q_values=True), actions, agent_values=np.zeros((8, 2), np.float32))
+                                manifest, SimpleNamespace(q_values=True), actions, agent_values=np.zeros((8, 2), np.float32),
+                                on_measured=on_measured)
 
 
 def test_one_dip_does_not_end_dagger(monkeypatch: pytest.MonkeyPatch) -> None:
     result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.6, 0.8, 0.75, 0.7, 0.9], patience=2)
     assert [r["round"] for r in result.rounds] == [0, 1, 2, 3, 4, 5]  # round 2 dips, round 3 improves; 4 and 5 end it
     assert result.kept == 3 and result.trained.name == 3  # the wrapper measured best, trained after round 2
+
+
+def test_every_measured_wrapper_is_handed_out_with_its_round(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list = []
+    result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.6, 0.8, 0.75, 0.7, 0.9], patience=2, on_measured=lambda r, trained: seen.append((r, trained.name)))
+    assert seen == [(r["round"], r["round"]) for r in result.rounds]  # round r drove with the wrapper trained after round r - 1
 
 
 def test_patience_one_stops_at_the_first_dip(monkeypatch: pytest.MonkeyPatch) -> None:

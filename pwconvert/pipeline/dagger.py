@@ -13,6 +13,7 @@ the export check stay honest.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -75,11 +76,13 @@ def dagger(
     actions: ActionMap,
     show_progress: bool = False,
     agent_values: np.ndarray | None = None,
+    on_measured: Callable[[int, TrainResult], None] | None = None,
 ) -> DaggerResult:
     """Up to `training.dagger` rounds of drive, label, aggregate and retrain after the first fit.
 
     `agent_values`: the black box's action values on the data (value-based agents), extended with theirs on the
-    visited states, for the heads to learn as the first fit did."""
+    visited states, for the heads to learn as the first fit did. `on_measured(round, wrapper)` is called with each
+    wrapper once its round has measured it, the ones not kept included (bench_dagger evaluates every one)."""
     config = manifest.training
     if config.dagger == 0:
         return DaggerResult(first)
@@ -98,6 +101,8 @@ def dagger(
                               visited.episode)
             stats = visited.return_stats()
             result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})
+            if on_measured is not None:
+                on_measured(round_, current)
             misses = 0 if improved(score["metric"], score["value"], score["se"], best_score, best_se) else misses + 1
             if better(score["metric"], score["value"], best_score):
                 best, best_score, best_se, result.kept = current, score["value"], score["se"], round_
