@@ -1,6 +1,6 @@
 """Agents that are not examples, trained here and wrapped as a new user would: SB3 DQN and A2C, sb3-contrib QR-DQN and
 ARS (its linear policy: z is the observation itself), and a dueling TorchScript Q-net on CartPole-v1; an SB3 DQN and
-PPO on Acrobot-v1, an environment no example uses.
+PPO on Acrobot-v1, an environment no example uses; an sb3-contrib TQC (continuous torque) on Pendulum-v1.
 
     python benchmarks/bench_unseen.py [AGENT ...]   # default: every agent; 5-10 minutes each on 2 cores
 
@@ -10,7 +10,7 @@ n_delta 2; the best greedy checkpoint kept, looked at
 every 5,000 steps). `dueling` is the trained DQN's Q-function rebuilt as a dueling net,
 q = V(f) + A(f) - mean A(f), and saved as TorchScript: its output is no single linear layer, so `init` must find
 `agent.latent` itself. Then `pwconvert init` writes the manifest and `pwconvert wrap` runs with every default, and
-again with one prototype per action, chosen as the paper does (`class_mean`): fidelity with each, and the black box's
+again (discrete actions) with one prototype per action, chosen as the paper does (`class_mean`): fidelity with each, and the black box's
 confidence at each prototype as bundle.json records it, with wrap's warnings. init gives a value-based agent several
 `confident` prototypes per action, so for those a third wrap keeps only init's first one per action: what the others
 buy. The agents measured replace their entries in unseen.json; UNSEEN.md is rewritten from it.
@@ -47,6 +47,7 @@ AGENTS = {
                     "exploration_final_eps": 0.1, "policy_kwargs": {"net_arch": [256, 256]}}, 1, 100_000, "Acrobot-v1"),
     "acrobot-ppo": ("stable_baselines3", "PPO", {"n_steps": 256, "gae_lambda": 0.94, "gamma": 0.99, "n_epochs": 4, "ent_coef": 0.0}, 16, 300_000, "Acrobot-v1"),
     "ars": ("sb3_contrib", "ARS", {"n_delta": 2}, 1, 50_000, "CartPole-v1"),
+    "tqc": ("sb3_contrib", "TQC", {"learning_rate": 1e-3}, 1, 20_000, "Pendulum-v1"),
 }
 POLICIES = {"ars": "LinearPolicy"}
 """The policy class where it is not MlpPolicy."""
@@ -60,6 +61,12 @@ def env_id(name: str) -> str:
     return AGENTS[DERIVED.get(name, name)][5]
 
 
+def continuous(name: str) -> bool:
+    import gymnasium as gym
+
+    return isinstance(gym.make(env_id(name)).action_space, gym.spaces.Box)
+
+
 def greedy(model, env_name: str) -> float:
     """Mean return of `model.predict(deterministic=True)` over 10 seeded episodes of `env_name`."""
     import gymnasium as gym
@@ -70,7 +77,7 @@ def greedy(model, env_name: str) -> float:
         done, total = False, 0.0
         while not done:
             action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(int(action))
+            obs, reward, terminated, truncated, _ = env.step(action if isinstance(env.action_space, gym.spaces.Box) else int(action))
             total, done = total + float(reward), terminated or truncated
         returns.append(total)
     return float(np.mean(returns))
@@ -190,10 +197,11 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     work.mkdir()
     starter = yaml.safe_load(starter_manifest(agent, env_id(name), q_values=True if name in Q_NETWORKS else None))
     per_action = len(starter["actions"][0]["prototypes"])
-    manifests = {f"init's manifest ({per_action} prototype{'s' if per_action > 1 else ''} per action)": starter,
-                 "1 prototype per action, select: class_mean": first_only(starter, "class_mean")}
-    if per_action > 1:
-        manifests["init's first prototype per action only"] = first_only(starter)
+    manifests = {f"init's manifest ({per_action} prototype{'s' if per_action > 1 else ''} per action)": starter}
+    if not continuous(name):  # init's continuous prototypes are ideal actions, one per extreme: no class to average
+        manifests["1 prototype per action, select: class_mean"] = first_only(starter, "class_mean")
+        if per_action > 1:
+            manifests["init's first prototype per action only"] = first_only(starter)
     for label, manifest in manifests.items():
         path = work / "manifest.yaml"
         path.write_text(yaml.safe_dump(manifest, sort_keys=False))
@@ -225,7 +233,8 @@ def report(r: dict) -> str:
         "",
         "Rerun with `python benchmarks/bench_unseen.py [AGENT ...]`. Each agent (the RL Baselines3 Zoo's settings for its "
         "algorithm; the ARS sb3-contrib's defaults with n_delta 2; best greedy checkpoint over 10 episodes kept) is wrapped from `pwconvert init`'s manifest (`confident` "
-        "prototypes, several per action for value-based agents), again with one `class_mean` prototype per action (the paper's choice), "
+        "prototypes, several per action for value-based agents; for continuous actions, init's two ideal actions at the extremes), "
+        "again with one `class_mean` prototype per action (the paper's choice; discrete actions), "
         "and each value-based agent also with init's first prototype per action only. "
         "Confidence percentile: the share of visited states where the black box chose the prototype's action whose "
         "confidence (probability; value margin for value-based agents) is at or below the prototype's. Warnings: the "
@@ -237,21 +246,23 @@ def report(r: dict) -> str:
         "after replaying the wrapper's episode through its first action that is not the black box's (\"first different action\") and what "
         "the wrapper's play after that adds (\"later play\"); means with standard errors; not measured for agents measured before it existed.",
         "",
-        "| agent (measured) | manifest | on-policy accuracy | within 1% of best value | held-out / training accuracy | reward (black box, same seeds) | reward difference, split | least confidence percentile at a prototype | wrap's prototype warnings | DAgger rounds | wrap time |",
+        "| agent (measured) | manifest | on-policy accuracy (MSE: continuous actions) | within 1% of best value | held-out / training accuracy or MSE | reward (black box, same seeds) | reward difference, split | least confidence percentile at a prototype | wrap's prototype warnings | DAgger rounds | wrap time |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, a in r["agents"].items():
         for label, w in a["wraps"].items():
             fid, ev = w["fidelity"], w["evaluation"]
-            rounds = " -> ".join(f"{100 * x['value']:.2f}%" for x in w["dagger"]["rounds"])
+            shown = lambda value: f"MSE {value:.2g}" if fid["metric"] == "mse" else f"{100 * value:.2f}%"  # noqa: E731
+            rounds = " -> ".join(shown(x["value"]) for x in w["dagger"]["rounds"])
+            percentiles = [p["confidence_percentile"] for p in w["prototypes"] if p["confidence_percentile"] is not None]
             tie = f"{100 * fid['on_policy_near_tie']:.2f}%" if "on_policy_near_tie" in fid else "-"
             lines.append(
                 f"| {name}: {a['algorithm']} on {a['env']}, {a['training_steps']} steps, greedy {a['agent_greedy_return']:.1f} ({a['measured'][:10]}, {a['machine']['cpu']}) | "
                 f"{label}{''.join(f'; agent.{k}: {json.dumps(v)}' for k, v in w['agent_keys'].items())} | "
-                f"{100 * fid['on_policy']:.2f}% ({ev['on_policy']['states']} states) | {tie} | {100 * fid['test']:.2f}% / {100 * fid['train']:.2f}% | "
+                f"{shown(fid['on_policy'])} ({ev['on_policy']['states']} states) | {tie} | {shown(fid['test'])} / {shown(fid['train'])} | "
                 f"{ev['pwnet']['mean']:.1f} ± {ev['pwnet']['se']:.1f} ({ev['black_box']['mean']:.1f} ± {ev['black_box']['se']:.1f}) | "
                 f"{split_text(w.get('reward_attribution'))} | "
-                f"{100 * min(p['confidence_percentile'] for p in w['prototypes']):.1f}% | {len({t for p in w['prototypes'] for t in p['warnings']})} | "
+                f"{f'{100 * min(percentiles):.1f}%' if percentiles else '- (ideal actions)'} | {len({t for p in w['prototypes'] for t in p['warnings']})} | "
                 f"{rounds} (kept {w['dagger']['kept_round']}) | {w['seconds']:.0f} s |"
             )
     return "\n".join([*lines, ""])
