@@ -66,6 +66,7 @@ QRDQN_INIT = f"agents/qrdqn/{INIT}"
 DUELING_INIT = f"agents/dueling/{INIT}"
 ACROBOT_DQN_INIT = f"agents/acrobot-dqn/{INIT}"
 ACROBOT_PPO_INIT = "agents/acrobot-ppo/wraps/init's manifest (1 prototype per action)"
+TQC_INIT = "agents/tqc/wraps/init's manifest (2 prototypes per action)"
 
 
 def normalize(text: str) -> str:
@@ -448,6 +449,10 @@ FIGURES: list[Figure] = [
       J(UNSEEN, f"{ACROBOT_PPO_INIT}/reward_attribution/differing"), J(UNSEEN, f"{ACROBOT_PPO_INIT}/reward_attribution/episodes"),
       Calc(lambda e: e["black_box_outputs"][e["black_box_action"]] - e["black_box_outputs"][e["bundle_action"]], (costliest(ACROBOT_PPO_INIT),)),
       Calc(lambda e: e["black_box_after"], (costliest(ACROBOT_PPO_INIT),)), Calc(lambda e: e["black_box_return"], (costliest(ACROBOT_PPO_INIT),))),
+    F("An sb3-contrib TQC on Pendulum-v1 (a continuous torque), wrapped from init's two ideal-action prototypes: on-policy MSE {:.2g}, "
+      "and {:.1f} against the agent's {:.1f} (paired by seed, {:.2f} ± {:.2f}).",
+      J(UNSEEN, f"{TQC_INIT}/fidelity/on_policy"), J(UNSEEN, f"{TQC_INIT}/evaluation/pwnet/mean"), J(UNSEEN, f"{TQC_INIT}/evaluation/black_box/mean"),
+      J(UNSEEN, f"{TQC_INIT}/evaluation/reward_difference/mean"), J(UNSEEN, f"{TQC_INIT}/evaluation/reward_difference/se")),
     # The paper's baselines (reproduce.py)
     F("regenerates the three tables in [`benchmarks/reproduce/TABLES.md`](benchmarks/reproduce/TABLES.md) ({} runs x {} episodes, about {:.1f} minutes):",
       J(TABLES.format("cartpole"), "runs"), J(TABLES.format("cartpole"), "episodes"),
