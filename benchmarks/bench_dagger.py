@@ -15,6 +15,9 @@ moves by more than that from one 30 seeds to the next. So both also run LONG_RUN
 and the bound is checked there too, with the wrapper's return minus the black box's paired by seed
 (Trajectories.return_difference) and its standard error.
 
+Every round's wrapper, kept or not, also drives the 30 evaluation episodes, to show whether meeting the bar's
+agreement part decides whether the reward there meets the bound.
+
 The DQN is measured with its example's manifest (four `confident` prototypes per action, as `pwconvert init` writes
 for a value-based agent) and with manifest_paper.yaml (the paper's one `class_mean` prototype per action, the setup
 bench_fidelity compares with the authors' loop): a wrapper with one prototype per action fits this agent's choices
