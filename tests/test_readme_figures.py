@@ -414,7 +414,7 @@ FIGURES: list[Figure] = [
                                                                      "reward_attribution/later_play/se")),
       Calc(lambda a: a["episodes"] if a["differing"] == a["episodes"] else f"{a['differing']} of {a['episodes']}", (J(DAGGER, f"{DQN_EXAMPLE}/seeds/seed=1/reward_attribution"),))),
     F("Agreement does not settle that bound: DAGGER.md also drives every round's wrapper, kept or not, through the same {} episodes, and of the "
-      "{} that meet the bar's agreement part {} meet the reward bound, their reward minus the black box's ranging from {:.1f} to {:+.1f}.",
+      "{} wrappers that meet the bar's agreement part, {} meet the reward bound, their reward minus the black box's ranging from {:.1f} to {:+.1f}.",
       J(DAGGER, "episodes"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/meet_agreement_bar"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_within_bound"),
       J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_difference/min"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_difference/max")),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}; "
