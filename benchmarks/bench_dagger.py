@@ -71,30 +71,26 @@ def _seed(data, seed: int, black_box) -> dict:
     driven = long_run(wrapper_policy(rounds.trained.model, data.black_box, data.actions), data.manifest)
     evaluation, theirs = _first(driven, EPISODES), _first(black_box, EPISODES)
     split = attribute_rewards(data.manifest.env, lambda obs: data.black_box.act(obs, data.actions), evaluation, theirs) if data.actions.space.discrete else None
+    on_policy = _scored(data, evaluation, theirs)
+    every_round = []
+    for model, measured in zip(wrappers, rounds.rounds):  # the kept wrapper has driven the evaluation episodes already
+        if measured["round"] == rounds.kept:
+            score = on_policy
+        else:
+            score = _scored(data, long_run(wrapper_policy(model, data.black_box, data.actions), data.manifest, EPISODES), theirs)
+        every_round.append({"round": measured["round"], "measured": {key: measured[key] for key in ("value", "se", "near_tie") if key in measured},
+                            "evaluation": score})
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
             "training": rounds.trained.fidelity["train"],
             "seconds": first.seconds + sum(r.get("train_seconds", 0.0) for r in rounds.rounds),
-            "on_policy": _scored(data, evaluation, theirs), "long_run": _scored(data, driven, black_box), "reward_attribution": split,
-            "every_round": [_every_round(data, model, measured, theirs) for model, measured in zip(wrappers, rounds.rounds)]}
+            "on_policy": on_policy, "long_run": _scored(data, driven, black_box), "reward_attribution": split, "every_round": every_round}
 
 
-def _every_round(data, model, measured: dict, black_box) -> dict:
-    """A round's wrapper, kept or not: what DAgger measured on the round's own episodes, and the same wrapper on the
-    evaluation episodes beside the black box (`black_box`: its run on them), as the kept one is scored."""
-    from pwconvert.pipeline.collect import run_episodes
-    from pwconvert.pipeline.dagger import wrapper_policy
-
-    visited = run_episodes(data.manifest.env, wrapper_policy(model, data.black_box, data.actions), seed=data.manifest.evaluation.seed, episodes=EPISODES,
-                           num_envs=16, keep_obs=False)
-    return {"round": measured["round"], "measured": {key: measured[key] for key in ("value", "se", "near_tie") if key in measured},
-            "evaluation": _scored(data, visited, black_box)}
-
-
-def long_run(policy, manifest):
-    """`policy`'s LONG_RUN episodes from wrap's first evaluation seed."""
+def long_run(policy, manifest, episodes: int = LONG_RUN):
+    """`policy`'s first `episodes` episodes from wrap's first evaluation seed (a run of EPISODES is the evaluation's)."""
     from pwconvert.pipeline.collect import run_episodes
 
-    return run_episodes(manifest.env, policy, seed=manifest.evaluation.seed, episodes=LONG_RUN, num_envs=16, keep_obs=False)
+    return run_episodes(manifest.env, policy, seed=manifest.evaluation.seed, episodes=episodes, num_envs=16, keep_obs=False)
 
 
 def within_bound(reward: dict, black_box: dict) -> bool:
