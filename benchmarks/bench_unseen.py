@@ -198,7 +198,8 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
     starter = yaml.safe_load(starter_manifest(agent, env_id(name), q_values=True if name in Q_NETWORKS else None))
     per_action = len(starter["actions"][0]["prototypes"])
     manifests = {f"init's manifest ({per_action} prototype{'s' if per_action > 1 else ''} per action)": starter}
-    if not continuous(name):  # init's continuous prototypes are ideal actions, one per extreme: no class to average
+    discrete = not continuous(name)
+    if discrete:  # init's continuous prototypes are ideal actions, one per extreme: no class to average
         manifests["1 prototype per action, select: class_mean"] = first_only(starter, "class_mean")
         if per_action > 1:
             manifests["init's first prototype per action only"] = first_only(starter)
@@ -212,17 +213,17 @@ def measure(name: str, folder: Path, trained: dict[str, tuple[Path, float]]) -> 
             "fidelity": meta["metrics"]["fidelity"], "evaluation": meta["metrics"]["evaluation"], "dagger": meta["metrics"]["dagger"],
             "seconds": sum(wrapped.timings.values()), "training": {k: meta["training"][k] for k in ("epochs_run", "stopped", "prototype_size")},
             "prototypes": [{k: p[k] for k in ("name", "selection", "episode", "step", "confidence_percentile", "warnings")} for p in meta["prototypes"]],
-            "reward_attribution": _attribution(wrapped.bundle, agent, meta),
+            "reward_attribution": _attribution(wrapped.bundle, agent, discrete),
         }
     return result
 
 
-def _attribution(bundle: Path, agent: Path, meta: dict) -> dict:
+def _attribution(bundle: Path, agent: Path, discrete: bool) -> dict:
     """wrap's own evaluation episodes again (evaluate's defaults), the reward difference split at each episode's
     first different action; continuous actions have none, so they get the reason instead."""
     from pwconvert.pipeline.evaluate import evaluate_bundle
 
-    if meta["action_space"]["type"] != "discrete":
+    if not discrete:
         return {"unavailable": "continuous actions have no first different action"}
     return evaluate_bundle(bundle, agent, record=False, attribute=True)["reward_attribution"]
 
