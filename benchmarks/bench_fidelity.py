@@ -103,7 +103,7 @@ def _case(data) -> dict:
         "black_box_reward": black_box.return_stats(),
         "pwconvert_first_fit": {
             "seconds": first.seconds, "epochs": len(first.history), "steps": first.steps, "stopped": first.stopped, "held_out": first.fidelity["test"],
-            "on_policy": _drive(wrapper_policy(first.model, data.black_box, data.actions), data, seed),
+            "polish": first.polish, "on_policy": _drive(wrapper_policy(first.model, data.black_box, data.actions), data, seed),
         },
         **({"pwconvert_actions_alone": {
             "seconds": actions_alone.seconds, "epochs": len(actions_alone.history), "steps": actions_alone.steps, "stopped": actions_alone.stopped,
@@ -174,6 +174,12 @@ def _train(data, config):
     return train_pwnet(data.prototype_latents, data.weights, (), data.latents, data.targets, data.splits, config, data.actions, agent_values=data.agent_values)
 
 
+def _polish_text(fit: dict) -> str:
+    """`, polish kept` or `, polish undone`: whether the L-BFGS polish after the epochs lowered the training loss."""
+    polish = fit.get("polish")
+    return "" if not polish else f", polish {'kept' if polish['kept'] else 'undone'}"
+
+
 def _threads(data) -> dict:
     """Seconds of the default fit with 1 and 2 torch threads, idle and beside one busy process (median of repeats)."""
     result = {"load_average_before": os.getloadavg()[0]}
@@ -241,7 +247,7 @@ def report(r: dict) -> str:
         bb = _reward(c["black_box_reward"])
         rows = [
             ("authors' loop (batch 32, 100 epochs)", c["authors_loop"]["seconds"], c["authors_loop"]),
-            (f"pwconvert default fit ({c['pwconvert_first_fit']['epochs']} epochs, {c['pwconvert_first_fit']['stopped']}"
+            (f"pwconvert default fit ({c['pwconvert_first_fit']['epochs']} epochs, {c['pwconvert_first_fit']['stopped']}{_polish_text(c['pwconvert_first_fit'])}"
              + (", learning the values)" if c.get("pwconvert_first_fit_temperature") else ")"), c["pwconvert_first_fit"]["seconds"], c["pwconvert_first_fit"]),
             *([(f"pwconvert fit on the actions alone (value_temperature 0; {c['pwconvert_actions_alone']['epochs']} epochs)",
                 c["pwconvert_actions_alone"]["seconds"], c["pwconvert_actions_alone"])] if "pwconvert_actions_alone" in c else []),

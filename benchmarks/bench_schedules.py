@@ -4,7 +4,7 @@
 
 On the agents of bench_fidelity.py (same latents, split and prototypes), each schedule is one change to the
 manifest's `training` section: a lower learning rate, a faster decay, more or less patience, a smaller
-batch. Each is fitted at the same ten training seeds; the held-out accuracy's mean and standard error decide, since
+batch, no L-BFGS polish after the epochs. Each is fitted at the same ten training seeds; the held-out accuracy's mean and standard error decide, since
 one fit's accuracy varies from seed to seed by about as much as schedules differ. The authors' loop's mean over its
 seeds is read from fidelity.json (bench_fidelity.py, same latents) when that file is there.
 """
@@ -35,6 +35,7 @@ SCHEDULES: dict[str, dict] = {
     "patience 12": {"patience": 12},
     "patience 5": {"patience": 5},
     "batch 128": {"batch_size": 128},
+    "no polish": {"polish": 0},
 }
 """name -> changes to the manifest's training section."""
 

@@ -43,7 +43,7 @@ def _clusters(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return (centres[labels] + rng.normal(size=(n, 16))).astype(np.float32), labels
 
 
-def _fit(latents: np.ndarray, targets: np.ndarray, space: ActionSpace, activations=(), seed: int = 0, epochs: int = 8):
+def _fit(latents: np.ndarray, targets: np.ndarray, space: ActionSpace, activations=(), seed: int = 0, epochs: int = 8, polish: int = 30):
     episode = np.repeat(np.arange(len(latents) // 100), 100)
     splits = split_rows(episode, 0.2, 0.1, seed)
     if space.discrete:  # one prototype per action: its first training state
@@ -51,7 +51,7 @@ def _fit(latents: np.ndarray, targets: np.ndarray, space: ActionSpace, activatio
     else:  # a +1 and a -1 prototype for the single dimension
         protos = latents[:2]
     weights = np.eye(space.size, dtype=np.float32) if space.discrete else np.array([[1.0, -1.0]], np.float32)
-    config = TrainingConfig(prototype_size=8, epochs=epochs, batch_size=128, seed=seed)
+    config = TrainingConfig(prototype_size=8, epochs=epochs, batch_size=128, seed=seed, polish=polish)
     return train_pwnet(protos, weights, activations, latents, targets, splits, config, ActionMap(space))
 
 
@@ -80,10 +80,13 @@ def test_training_leaves_out_latent_features_that_are_zero_on_every_training_sta
     widths = []
     project = PrototypeHeads.project
     monkeypatch.setattr(PrototypeHeads, "project", lambda self, x, features=None: widths.append((torch.is_grad_enabled(), x.shape[1])) or project(self, x, features))
-    result = _fit(z, labels, DISCRETE, epochs=3)
+    result = _fit(z, labels, DISCRETE, epochs=3, polish=0)
     assert result.fidelity["test"] > 0.97
     assert {width for grad, width in widths if grad} == {16}
     assert {width for grad, width in widths if not grad} == {20}  # validation and scores: the whole latent
+    widths.clear()
+    _fit(z, labels, DISCRETE, epochs=3)
+    assert {width for grad, width in widths if grad} == {16}  # the polish too
     torch.manual_seed(0)
     initial = PWNet(torch.zeros(3, 20), torch.eye(3), (), 8, 1e-5).heads.w1.detach()
     trained = result.model.heads.w1.detach()
@@ -205,3 +208,48 @@ def test_a_value_based_agent_is_distilled_a_near_tie_stays_near_even() -> None:
     assert tied == pytest.approx(0.48, abs=0.05)  # softmax([2, 1.96, 0]) tops at 0.48
     hard_sure, hard_tied, hard_tau = confidence(0.0)
     assert hard_tau is None and hard_sure > 0.9 and hard_tied > 0.9  # the action alone: a certainty the agent lacks
+
+
+def _linear(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A black box acting on argmax(A z): no gap between actions, so minibatch epochs leave errors at the boundaries."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(n, 8)).astype(np.float32)
+    return z, (z @ rng.normal(size=(8, 3))).argmax(axis=1)
+
+
+def test_the_polish_fits_what_the_epochs_left_and_reports_it() -> None:
+    from dataclasses import replace
+
+    from pwconvert.pipeline.train import POLISH_SHARE, fidelity
+
+    z, labels = _linear()
+    config = TrainingConfig(prototype_size=8, epochs=8, batch_size=128, seed=0, polish=0)
+    plain = _fit_with(config, z, labels)
+    polished = _fit_with(replace(config, polish=30), z, labels)
+    assert plain.polish is None
+    train = split_rows(np.repeat(np.arange(len(z) // 100), 100), 0.2, 0.1, 0).train
+    report = polished.polish
+    assert report["kept"] and report["rows"] == int(np.ceil(POLISH_SHARE * len(train))) and 1 <= report["iterations"] <= 30
+    plain_loss = fidelity(plain.model, torch.as_tensor(z[train]), torch.as_tensor(labels[train]), ActionMap(DISCRETE))[1]
+    assert report["train_loss_before"] == pytest.approx(plain_loss, rel=1e-5)  # measured on the epochs' heads
+    assert polished.fidelity["train"] > plain.fidelity["train"] + 0.01
+    assert polished.fidelity["test"] > plain.fidelity["test"] + 0.01  # held out: fitted better, not memorised
+
+
+def test_a_polish_that_raises_the_training_loss_is_undone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Polished on one state alone, the heads fit it at the others' expense: the loss on all rows rises, and the
+    epochs' heads are kept as they were."""
+    from dataclasses import replace
+
+    import pwconvert.pipeline.train as train_module
+
+    monkeypatch.setattr(train_module, "POLISH_SHARE", 1e-9)
+    z, labels = _linear()
+    config = TrainingConfig(prototype_size=8, epochs=2, batch_size=128, seed=0, polish=0)
+    plain = _fit_with(config, z, labels)
+    undone = _fit_with(replace(config, polish=30), z, labels)
+    report = undone.polish
+    assert report["rows"] == 1 and not report["kept"] and report["train_loss_after"] > report["train_loss_before"]
+    for name, value in plain.model.heads.state_dict().items():
+        assert torch.equal(undone.model.heads.state_dict()[name], value), name
+    assert undone.fidelity == plain.fidelity

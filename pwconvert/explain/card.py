@@ -300,10 +300,14 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def training_text(training: dict[str, Any]) -> str:
-    """`70 epochs (stopped: patience; best 55)`, what the heads learned, and the DAgger setting."""
+    """`70 epochs (stopped: patience; best 55)`, the polish, what the heads learned, and the DAgger setting."""
     run = training.get("epochs_run", training.get("epochs"))
     why = f"stopped: {training['stopped']}; " if training.get("stopped") else ""
     tau = training.get("value_targets_temperature")
     learned = f", learning the agent's action values (softmax at temperature {tau:.3g})" if tau else ""
+    polished = training.get("polished")
+    polish = ""
+    if polished:
+        polish = f", L-BFGS polish on the {polished['rows']} states fitted worst ({'kept' if polished['kept'] else 'undone: the training loss did not fall'})"
     dagger = f", then up to {training['dagger']} DAgger rounds" if training.get("dagger") else ""
-    return f"{run} epochs ({why}best {training['best_epoch']}){learned}{dagger}"
+    return f"{run} epochs ({why}best {training['best_epoch']}){polish}{learned}{dagger}"

@@ -200,6 +200,9 @@ class TrainingConfig:
     """Without a fixed `epochs`: stop after this many epochs in which the validation loss did not improve by 0.1%."""
     max_steps: int = 20_000
     """Budget of optimizer steps per fit, whatever the stopping rule."""
+    polish: int = 30
+    """L-BFGS iterations after the epochs, on the training states fitted worst; kept only where they lower the loss on
+    all training states (0: off)."""
     max_seconds: float | None = None
     """Optional wall-clock budget per fit (a wrap that hits it is no longer reproducible to the byte)."""
     batch_size: int = 256

@@ -182,7 +182,8 @@ def bundle_meta(run: WrapRun) -> dict[str, Any]:
         "familiarity": run.familiarity,
         "training": {
             **asdict(manifest.training), "best_epoch": run.first.best_epoch, "epochs_run": len(run.first.history), "steps": run.first.steps,
-            "stopped": run.first.stopped, "value_targets_temperature": run.first.temperature, "torch": torch.__version__,
+            "stopped": run.first.stopped, "value_targets_temperature": run.first.temperature, "polished": run.first.polish,
+            "torch": torch.__version__,
         },
         "data": {
             "episodes": int(len(data.episode_seeds)),

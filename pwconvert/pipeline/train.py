@@ -6,6 +6,8 @@ of the agent's action values at a temperature set by their typical margin, so a 
 almost the same teaches "either, this one slightly", not a certainty the agent does not have (hard labels there
 make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is
 measured on whole episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
+Minibatch Adam leaves the heads short of the training loss's minimum (its own noise), so a short full-batch L-BFGS
+polish on the states they fit worst follows, kept only where it lowers the loss on all training states.
 """
 
 from __future__ import annotations
@@ -74,6 +76,8 @@ class TrainResult:
     """Why training stopped: 'epochs', 'patience', 'max_steps' or 'max_seconds'."""
     temperature: float | None = None
     """The softmax temperature of the action values learned (value-based agents), in their units; None: hard labels."""
+    polish: dict[str, float | int | bool] | None = None
+    """The L-BFGS polish after the epochs (`polish`): rows, iterations, training loss before and after, kept; None: off."""
 
 
 def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tuple[torch.Tensor, float] | None:
@@ -119,6 +123,52 @@ def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bo
     if discrete:
         return F.cross_entropy(values, target)
     return F.mse_loss(model.activate(values), target)
+
+
+def _excess_losses(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """Each row's loss above the least it can be: cross-entropy less the target's own entropy (KL divergence) for
+    value targets, whose near-even rows can never reach zero; the loss itself otherwise."""
+    if not discrete:
+        return (model.activate(values) - target).pow(2).mean(dim=1)
+    losses = F.cross_entropy(values, target, reduction="none")
+    if target.ndim == 2:
+        losses = losses + torch.special.xlogy(target, target).sum(dim=1)
+    return losses
+
+
+POLISH_SHARE = 0.3
+"""The share of training states, those fitted worst, that the L-BFGS polish works on: the others are fitted already,
+and leaving them out makes each iteration this much cheaper."""
+
+
+def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: torch.Tensor | None, discrete: bool, iterations: int) -> dict:
+    """L-BFGS on the training rows the heads fit worst; undone unless the loss on every training row fell."""
+    def full_loss() -> float:
+        with torch.no_grad():
+            return float(sum(_loss(model, model(z_fit[rows], features)[0], learned[rows], discrete) * len(rows)
+                             for rows in torch.arange(len(z_fit)).split(_EVAL_CHUNK))) / len(z_fit)
+
+    with torch.no_grad():
+        excess = torch.cat([_excess_losses(model, model(z_fit[rows], features)[0], learned[rows], discrete)
+                            for rows in torch.arange(len(z_fit)).split(_EVAL_CHUNK)])
+    worst = excess.topk(min(len(z_fit), max(1, math.ceil(POLISH_SHARE * len(z_fit))))).indices
+    z_worst, goal = z_fit[worst], learned[worst]
+    before, saved = full_loss(), copy.deepcopy(model.heads.state_dict())
+    optimizer = torch.optim.LBFGS(model.heads.parameters(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        optimizer.zero_grad(set_to_none=True)
+        loss = _loss(model, model(z_worst, features)[0], goal, discrete)
+        loss.backward()
+        return loss
+
+    optimizer.step(closure)
+    after = full_loss()
+    kept = math.isfinite(after) and after < before
+    if not kept:
+        model.heads.load_state_dict(saved)
+    return {"rows": len(worst), "iterations": int(optimizer.state_dict()["state"][0]["n_iter"]), "train_loss_before": before,
+            "train_loss_after": after, "kept": kept}
 
 
 def _better(metric: str, score: tuple[float, float], best: tuple[float, float] | None) -> bool:
@@ -171,7 +221,7 @@ def train_pwnet(
     `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
     follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
     for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
-    epoch best on validation is kept. `start` continues from trained heads (DAgger rounds). `agent_values`: the black
+    epoch best on validation is kept, then polished (`_polish`) unless the time budget ran out. `start` continues from trained heads (DAgger rounds). `agent_values`: the black
     box's action values per state, for a value-based agent: the heads then learn them (`value_targets`, at
     `value_temperature`), and accuracy is still measured against the agent's action.
     """
@@ -244,9 +294,12 @@ def train_pwnet(
             model.heads.load_state_dict(best_state)
         else:
             best_epoch = epoch
+        polished = None
+        if config.polish and stopped != "max_seconds" and len(z_train):
+            polished = _polish(model, z_fit, learned_train, features, discrete, config.polish)
         model.eval()
         model.cache_prototypes()
         scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
         if len(z_val):
             scores["val"] = fidelity(model, z_val, y_val, actions)[0]
-        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped, temperature)
+        return TrainResult(model, metric, scores, best_epoch, history, time.perf_counter() - started, steps, stopped, temperature, polished)
