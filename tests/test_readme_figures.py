@@ -484,13 +484,15 @@ FIGURES: list[Figure] = [
       Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds"))),
     F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
-    F("Over {} training seeds ([`benchmarks/SCHEDULES.md`](benchmarks/SCHEDULES.md), `python benchmarks/bench_schedules.py`), no single change "
-      "to the schedule meets the authors' means on every agent: a patience of 12 meets CartPole PPO's ({:.2%}) but not LunarLander PPO's "
-      "({:.2%}), at {:.1f}x the default's optimizer steps on CartPole; a learning-rate decay of 0.85 comes nearest on LunarLander PPO ({:.2%}) "
-      "and lowers the DQN to {:.2%}.",
-      J(SCHEDULES, "seeds"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/patience 12/held_out"), J(SCHEDULES, f"{LUNAR_PPO}/schedules/patience 12/held_out"),
-      Ratio(J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/patience 12/steps"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/default/steps")),
-      J(SCHEDULES, f"{LUNAR_PPO}/schedules/decay 0.85/held_out"), J(SCHEDULES, f"{LUNAR_DQN}/schedules/decay 0.85/held_out")),
+    F("Over {} training seeds ([`benchmarks/SCHEDULES.md`](benchmarks/SCHEDULES.md), `python benchmarks/bench_schedules.py`), the polish lifts "
+      "the default fit from {:.2%} to {:.2%} on CartPole PPO and from {:.2%} to {:.2%} on LunarLander PPO, and leaves the DQN at {:.2%}. No single "
+      "change to the schedule meets the authors' means on every agent: none reaches CartPole PPO's {:.3%} (a learning-rate decay of 0.85 comes "
+      "nearest, {:.3%}, and lowers the DQN to {:.2%}); a learning rate of 0.01 with a decay of 0.88 gives LunarLander PPO {:.2%} and the DQN {:.2%}.",
+      J(SCHEDULES, "seeds"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/no polish/held_out"), J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/default/held_out"),
+      J(SCHEDULES, f"{LUNAR_PPO}/schedules/no polish/held_out"), J(SCHEDULES, f"{LUNAR_PPO}/schedules/default/held_out"),
+      J(SCHEDULES, f"{LUNAR_DQN}/schedules/default/held_out"), J(SCHEDULES, f"{CARTPOLE_PPO}/authors_loop/held_out"),
+      J(SCHEDULES, f"{CARTPOLE_PPO}/schedules/decay 0.85/held_out"), J(SCHEDULES, f"{LUNAR_DQN}/schedules/decay 0.85/held_out"),
+      J(SCHEDULES, f"{LUNAR_PPO}/schedules/lr 0.01, decay 0.88/held_out"), J(SCHEDULES, f"{LUNAR_DQN}/schedules/lr 0.01, decay 0.88/held_out")),
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
