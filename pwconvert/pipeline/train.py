@@ -6,8 +6,8 @@ of the agent's action values at a temperature set by their typical margin, so a 
 almost the same teaches "either, this one slightly", not a certainty the agent does not have (hard labels there
 make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is
 measured on whole episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
-Minibatch Adam leaves the heads short of the training loss's minimum (its own noise), so a short full-batch L-BFGS
-polish on the states they fit worst follows, kept only where it lowers the loss on all training states.
+Minibatch Adam leaves the heads short of the training loss's minimum (its own noise), so a short L-BFGS polish on
+the states they fit worst follows, kept only where it lowers the loss on all training states.
 """
 
 from __future__ import annotations
@@ -125,15 +125,17 @@ def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bo
     return F.mse_loss(model.activate(values), target)
 
 
-def _excess_losses(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
-    """Each row's loss above the least it can be: cross-entropy less the target's own entropy (KL divergence) for
-    value targets, whose near-even rows can never reach zero; the loss itself otherwise."""
-    if not discrete:
-        return (model.activate(values) - target).pow(2).mean(dim=1)
-    losses = F.cross_entropy(values, target, reduction="none")
-    if target.ndim == 2:
-        losses = losses + torch.special.xlogy(target, target).sum(dim=1)
-    return losses
+def _row_losses(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None, discrete: bool) -> torch.Tensor:
+    """Each row's term of `_loss` (their mean is it), in chunks, without gradients."""
+    losses = []
+    with torch.no_grad():
+        for rows in torch.arange(len(z)).split(_EVAL_CHUNK):
+            values = model(z[rows], features)[0]
+            if discrete:
+                losses.append(F.cross_entropy(values, target[rows], reduction="none"))
+            else:
+                losses.append((model.activate(values) - target[rows]).pow(2).mean(dim=1))
+    return torch.cat(losses)
 
 
 POLISH_SHARE = 0.3
@@ -142,18 +144,16 @@ and leaving them out makes each iteration this much cheaper."""
 
 
 def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: torch.Tensor | None, discrete: bool, iterations: int) -> dict:
-    """L-BFGS on the training rows the heads fit worst; undone unless the loss on every training row fell."""
-    def full_loss() -> float:
-        with torch.no_grad():
-            return float(sum(_loss(model, model(z_fit[rows], features)[0], learned[rows], discrete) * len(rows)
-                             for rows in torch.arange(len(z_fit)).split(_EVAL_CHUNK))) / len(z_fit)
+    """L-BFGS on the training rows the heads fit worst; undone unless the loss on every training row fell.
 
-    with torch.no_grad():
-        excess = torch.cat([_excess_losses(model, model(z_fit[rows], features)[0], learned[rows], discrete)
-                            for rows in torch.arange(len(z_fit)).split(_EVAL_CHUNK)])
+    "Worst" is the loss above the least it can be: for value targets, the cross-entropy less the target's own
+    entropy (the KL divergence), since a near-even row's cross-entropy never reaches zero."""
+    losses = _row_losses(model, z_fit, learned, features, discrete)
+    before = float(losses.mean())
+    excess = losses + torch.special.xlogy(learned, learned).sum(dim=1) if discrete and learned.ndim == 2 else losses
     worst = excess.topk(min(len(z_fit), max(1, math.ceil(POLISH_SHARE * len(z_fit))))).indices
     z_worst, goal = z_fit[worst], learned[worst]
-    before, saved = full_loss(), copy.deepcopy(model.heads.state_dict())
+    saved = copy.deepcopy(model.heads.state_dict())
     optimizer = torch.optim.LBFGS(model.heads.parameters(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe")
 
     def closure() -> torch.Tensor:
@@ -163,7 +163,7 @@ def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: 
         return loss
 
     optimizer.step(closure)
-    after = full_loss()
+    after = float(_row_losses(model, z_fit, learned, features, discrete).mean())
     kept = math.isfinite(after) and after < before
     if not kept:
         model.heads.load_state_dict(saved)
@@ -221,9 +221,10 @@ def train_pwnet(
     `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
     follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
     for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
-    epoch best on validation is kept, then polished (`_polish`) unless the time budget ran out. `start` continues from trained heads (DAgger rounds). `agent_values`: the black
-    box's action values per state, for a value-based agent: the heads then learn them (`value_targets`, at
-    `value_temperature`), and accuracy is still measured against the agent's action.
+    epoch best on validation is kept, then polished (`_polish`) unless the time budget ran out. `start` continues
+    from trained heads (DAgger rounds). `agent_values`: the black box's action values per state, for a value-based
+    agent: the heads then learn them (`value_targets`, at `value_temperature`), and accuracy is still measured
+    against the agent's action.
     """
     with _threads(config.threads):
         started = time.perf_counter()
