@@ -103,3 +103,17 @@ def test_state_file_is_relative_to_the_manifest(tmp_path: Path) -> None:
     m = load_manifest(_write(tmp_path, yaml.safe_dump(data)))
     state = m.actions[0].prototypes[0].state
     assert state.kind == "file" and state.file == tmp_path / "states" / "left.npy" and state.image == tmp_path / "left.png"
+
+
+def test_every_training_setting_is_in_the_schema_and_loads(tmp_path: Path) -> None:
+    """A field of TrainingConfig that the schema lacks would be refused as an unknown key (training has
+    additionalProperties: false), so a user could not set it."""
+    import json
+    from dataclasses import fields
+
+    from pwconvert.manifest import TrainingConfig
+
+    schema = json.loads((Path(__file__).parent.parent / "schemas" / "manifest.schema.json").read_text())
+    assert {f.name for f in fields(TrainingConfig)} == set(schema["properties"]["training"]["properties"])
+    m = load_manifest(_write(tmp_path, yaml.safe_dump(_example(training={"prototype_size": 16, "polish": 0}))))
+    assert m.training.polish == 0 and TrainingConfig().polish > 0
