@@ -82,8 +82,10 @@ class Rows:
 
 
 def _close_and_remove(file, folder: Path) -> None:
-    file.close()
-    shutil.rmtree(folder, True)
+    """A finalizer runs once: an interrupt inside it would stop the removal for good, so it waits until the end."""
+    with interrupts_held():
+        file.close()
+        shutil.rmtree(folder, True)
 
 
 STORE_PREFIX = "pwconvert-obs-"
