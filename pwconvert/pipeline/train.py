@@ -118,24 +118,21 @@ def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: Acti
     return (hits / n if discrete else sq_err / n), loss / n
 
 
-def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool) -> torch.Tensor:
-    """`target`: actions (class indices, or continuous actions), or value targets (one probability per action)."""
+def _loss(model: PWNet, values: torch.Tensor, target: torch.Tensor, discrete: bool, per_row: bool = False) -> torch.Tensor:
+    """`target`: actions (class indices, or continuous actions), or value targets (one probability per action).
+    `per_row`: each row's term instead of their mean."""
     if discrete:
-        return F.cross_entropy(values, target)
+        return F.cross_entropy(values, target, reduction="none" if per_row else "mean")
+    if per_row:
+        return F.mse_loss(model.activate(values), target, reduction="none").mean(dim=1)
     return F.mse_loss(model.activate(values), target)
 
 
 def _row_losses(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None, discrete: bool) -> torch.Tensor:
-    """Each row's term of `_loss` (their mean is it), in chunks, without gradients."""
-    losses = []
+    """Each row's term of `_loss`, in chunks, without gradients."""
     with torch.no_grad():
-        for rows in torch.arange(len(z)).split(_EVAL_CHUNK):
-            values = model(z[rows], features)[0]
-            if discrete:
-                losses.append(F.cross_entropy(values, target[rows], reduction="none"))
-            else:
-                losses.append((model.activate(values) - target[rows]).pow(2).mean(dim=1))
-    return torch.cat(losses)
+        return torch.cat([_loss(model, model(z[rows], features)[0], target[rows], discrete, per_row=True)
+                          for rows in torch.arange(len(z)).split(_EVAL_CHUNK)])
 
 
 POLISH_SHARE = 0.3
