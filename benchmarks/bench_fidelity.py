@@ -175,9 +175,13 @@ def _train(data, config):
 
 
 def _polish_text(fit: dict) -> str:
-    """`, polish kept` or `, polish undone`: whether the L-BFGS polish after the epochs lowered the training loss."""
+    """`, polish kept`, `, polish undone` or `, polish kept 20 of 30 iterations`: what of the L-BFGS polish after the
+    epochs lowered the training loss and stayed."""
     polish = fit.get("polish")
-    return "" if not polish else f", polish {'kept' if polish['kept'] else 'undone'}"
+    if not polish:
+        return ""
+    kept, tried = polish["iterations"], polish.get("tried", polish["iterations"])
+    return ", polish undone" if not polish["kept"] else ", polish kept" if kept == tried else f", polish kept {kept} of {tried} iterations"
 
 
 def _threads(data) -> dict:

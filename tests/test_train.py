@@ -230,6 +230,7 @@ def test_the_polish_fits_what_the_epochs_left_and_reports_it() -> None:
     train = split_rows(np.repeat(np.arange(len(z) // 100), 100), 0.2, 0.1, 0).train
     report = polished.polish
     assert report["kept"] and report["rows"] == int(np.ceil(POLISH_SHARE * len(train))) and 1 <= report["iterations"] <= 30
+    assert report["train_loss_after"] < report["train_loss_before"]
     plain_loss = fidelity(plain.model, torch.as_tensor(z[train]), torch.as_tensor(labels[train]), ActionMap(DISCRETE))[1]
     assert report["train_loss_before"] == pytest.approx(plain_loss, rel=1e-5)  # measured on the epochs' heads
     assert polished.fidelity["train"] > plain.fidelity["train"] + 0.01
@@ -237,8 +238,8 @@ def test_the_polish_fits_what_the_epochs_left_and_reports_it() -> None:
 
 
 def test_a_polish_that_raises_the_training_loss_is_undone(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Polished on one state alone, the heads fit it at the others' expense: the loss on all rows rises, and the
-    epochs' heads are kept as they were."""
+    """Polished on one state alone, the heads fit it at the others' expense: the loss on all rows rises at the first
+    check, the polish stops there, and the epochs' heads are kept as they were."""
     from dataclasses import replace
 
     import pwconvert.pipeline.train as train_module
@@ -249,7 +250,47 @@ def test_a_polish_that_raises_the_training_loss_is_undone(monkeypatch: pytest.Mo
     plain = _fit_with(config, z, labels)
     undone = _fit_with(replace(config, polish=30), z, labels)
     report = undone.polish
-    assert report["rows"] == 1 and not report["kept"] and report["train_loss_after"] > report["train_loss_before"]
+    assert report["rows"] == 1 and not report["kept"] and report["iterations"] == 0
+    assert 1 <= report["tried"] <= train_module.POLISH_CHUNK  # stopped at the first check, not after all 30
+    assert report["train_loss_after"] == report["train_loss_before"]
     for name, value in plain.model.heads.state_dict().items():
         assert torch.equal(undone.model.heads.state_dict()[name], value), name
     assert undone.fidelity == plain.fidelity
+
+
+def test_a_polish_keeps_the_chunks_that_lowered_the_loss_and_undoes_the_first_that_did_not(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a tenth of the states, L-BFGS first fits them better and then at the others' expense: the heads returned
+    are those after the last chunk that lowered the loss on all training states, not the ones after the chunk that
+    raised it."""
+    from dataclasses import replace
+
+    import pwconvert.pipeline.train as train_module
+    from pwconvert.pipeline.train import fidelity
+
+    monkeypatch.setattr(train_module, "POLISH_SHARE", 0.1)
+    partial = 0
+    for seed in (0, 1):
+        z, labels = _linear(seed=seed)
+        config = TrainingConfig(prototype_size=8, epochs=8, batch_size=128, seed=0, polish=60)
+        result = _fit_with(config, z, labels)
+        report = result.polish
+        train = split_rows(np.repeat(np.arange(len(z) // 100), 100), 0.2, 0.1, 0).train
+        final_loss = fidelity(result.model, torch.as_tensor(z[train]), torch.as_tensor(labels[train]), ActionMap(DISCRETE))[1]
+        assert report["train_loss_after"] == pytest.approx(final_loss, rel=1e-5)  # the heads kept, not the last tried
+        assert report["train_loss_after"] < report["train_loss_before"]
+        partial += 0 < report["iterations"] < report["tried"]
+        plain = _fit_with(replace(config, polish=report["iterations"]), z, labels)
+        assert plain.polish["iterations"] == report["iterations"]  # the same L-BFGS path, cut where it was kept
+        assert plain.polish["train_loss_after"] == pytest.approx(report["train_loss_after"], rel=1e-6)
+    assert partial  # at least one polish was cut short by a chunk that raised the loss
+
+
+def test_the_card_says_what_of_the_polish_was_kept() -> None:
+    from pwconvert.explain.card import training_text
+
+    base = {"epochs_run": 26, "stopped": "patience", "best_epoch": 25}
+    polished = lambda kept, tried: {**base, "polished": {"rows": 3150, "iterations": kept, "tried": tried, "kept": kept > 0}}  # noqa: E731
+    assert training_text(polished(30, 30)) == "26 epochs (stopped: patience; best 25), L-BFGS polish on the 3150 states fitted worst (30 iterations)"
+    assert training_text(polished(20, 28)).endswith("(20 iterations kept; the 8 after them undone: they raised the training loss)")
+    assert training_text(polished(0, 10)).endswith("(undone: the training loss did not fall)")
+    assert training_text(base) == "26 epochs (stopped: patience; best 25)"

@@ -299,15 +299,26 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
     return rows
 
 
+def _polish_text(polished: dict[str, Any] | None) -> str:
+    """`, L-BFGS polish on the 3150 states fitted worst (30 iterations)`, or what of it was undone and why."""
+    if not polished:
+        return ""
+    kept, tried = polished["iterations"], polished.get("tried", polished["iterations"])
+    if not polished["kept"]:
+        outcome = "undone: the training loss did not fall"
+    elif kept < tried:
+        outcome = f"{kept} iterations kept; the {tried - kept} after them undone: they raised the training loss"
+    else:
+        outcome = f"{kept} iterations"
+    return f", L-BFGS polish on the {polished['rows']} states fitted worst ({outcome})"
+
+
 def training_text(training: dict[str, Any]) -> str:
     """`70 epochs (stopped: patience; best 55)`, the polish, what the heads learned, and the DAgger setting."""
     run = training.get("epochs_run", training.get("epochs"))
     why = f"stopped: {training['stopped']}; " if training.get("stopped") else ""
     tau = training.get("value_targets_temperature")
     learned = f", learning the agent's action values (softmax at temperature {tau:.3g})" if tau else ""
-    polished = training.get("polished")
-    polish = ""
-    if polished:
-        polish = f", L-BFGS polish on the {polished['rows']} states fitted worst ({'kept' if polished['kept'] else 'undone: the training loss did not fall'})"
+    polish = _polish_text(training.get("polished"))
     dagger = f", then up to {training['dagger']} DAgger rounds" if training.get("dagger") else ""
     return f"{run} epochs ({why}best {training['best_epoch']}){polish}{learned}{dagger}"

@@ -201,8 +201,8 @@ class TrainingConfig:
     max_steps: int = 20_000
     """Budget of optimizer steps per fit, whatever the stopping rule."""
     polish: int = 30
-    """L-BFGS iterations after the epochs, on the training states fitted worst; kept only where they lower the loss on
-    all training states (0: off)."""
+    """L-BFGS iterations after the epochs, on the training states fitted worst; kept 10 at a time while they lower the
+    loss on all training states (0: off)."""
     max_seconds: float | None = None
     """Optional wall-clock budget per fit (a wrap that hits it is no longer reproducible to the byte)."""
     batch_size: int = 256

@@ -7,7 +7,7 @@ almost the same teaches "either, this one slightly", not a certainty the agent d
 make the heads memorise near-ties, which generalises worse). Data is split by episode, so the held-out fidelity is
 measured on whole episodes the heads never saw; a validation split decides when to stop and picks the best epoch.
 Minibatch Adam leaves the heads short of the training loss's minimum (its own noise), so a short L-BFGS polish on
-the states they fit worst follows, kept only where it lowers the loss on all training states.
+the states they fit worst follows, kept as far as it lowers the loss on all training states.
 """
 
 from __future__ import annotations
@@ -77,7 +77,8 @@ class TrainResult:
     temperature: float | None = None
     """The softmax temperature of the action values learned (value-based agents), in their units; None: hard labels."""
     polish: dict[str, float | int | bool] | None = None
-    """The L-BFGS polish after the epochs (`polish`): rows, iterations, training loss before and after, kept; None: off."""
+    """The L-BFGS polish after the epochs (`polish`): rows, iterations kept and tried, training loss before and after
+    (of the heads kept), kept (any iteration kept); None: off."""
 
 
 def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tuple[torch.Tensor, float] | None:
@@ -138,10 +139,14 @@ def _row_losses(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: t
 POLISH_SHARE = 0.3
 """The share of training states, those fitted worst, that the L-BFGS polish works on: the others are fitted already,
 and leaving them out makes each iteration this much cheaper."""
+POLISH_CHUNK = 10
+"""L-BFGS iterations between two checks of the loss on all training states: a polish that starts to fit the worst
+states at the others' expense is stopped, and its last chunk undone, before it spends the rest of its budget."""
 
 
 def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: torch.Tensor | None, discrete: bool, iterations: int) -> dict:
-    """L-BFGS on the training rows the heads fit worst; undone unless the loss on every training row fell.
+    """L-BFGS on the training rows the heads fit worst, in chunks of `POLISH_CHUNK` iterations; each chunk is kept only
+    if the loss on every training row fell, and the first that does not lower it is undone and ends the polish.
 
     "Worst" is the loss above the least it can be: for value targets, the cross-entropy less the target's own
     entropy (the KL divergence), since a near-even row's cross-entropy never reaches zero."""
@@ -150,8 +155,7 @@ def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: 
     excess = losses + torch.special.xlogy(learned, learned).sum(dim=1) if discrete and learned.ndim == 2 else losses
     worst = excess.topk(min(len(z_fit), max(1, math.ceil(POLISH_SHARE * len(z_fit))))).indices
     z_worst, goal = z_fit[worst], learned[worst]
-    saved = copy.deepcopy(model.heads.state_dict())
-    optimizer = torch.optim.LBFGS(model.heads.parameters(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe")
+    optimizer = torch.optim.LBFGS(model.heads.parameters(), lr=1.0, max_iter=POLISH_CHUNK, history_size=20, line_search_fn="strong_wolfe")
 
     def closure() -> torch.Tensor:
         optimizer.zero_grad(set_to_none=True)
@@ -159,13 +163,20 @@ def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: 
         loss.backward()
         return loss
 
-    optimizer.step(closure)
-    after = float(_row_losses(model, z_fit, learned, features, discrete).mean())
-    kept = math.isfinite(after) and after < before
-    if not kept:
-        model.heads.load_state_dict(saved)
-    return {"rows": len(worst), "iterations": int(optimizer.state_dict()["state"][0]["n_iter"]), "train_loss_before": before,
-            "train_loss_after": after, "kept": kept}
+    best, kept, tried = before, 0, 0
+    while tried < iterations:
+        saved = copy.deepcopy(model.heads.state_dict())
+        chunk = min(POLISH_CHUNK, iterations - tried)
+        optimizer.param_groups[0].update(max_iter=chunk, max_eval=chunk * 5 // 4)
+        optimizer.step(closure)
+        tried = int(optimizer.state_dict()["state"][0]["n_iter"])
+        after = float(_row_losses(model, z_fit, learned, features, discrete).mean())
+        if not (math.isfinite(after) and after < best):
+            model.heads.load_state_dict(saved)
+            break
+        best, kept = after, tried
+    return {"rows": len(worst), "iterations": kept, "tried": tried, "train_loss_before": before, "train_loss_after": best,
+            "kept": kept > 0}
 
 
 def _better(metric: str, score: tuple[float, float], best: tuple[float, float] | None) -> bool:
