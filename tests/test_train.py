@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -291,6 +293,23 @@ def test_the_card_says_what_of_the_polish_was_kept() -> None:
     base = {"epochs_run": 26, "stopped": "patience", "best_epoch": 25}
     polished = lambda kept, tried: {**base, "polished": {"rows": 3150, "iterations": kept, "tried": tried, "kept": kept > 0}}  # noqa: E731
     assert training_text(polished(30, 30)) == "26 epochs (stopped: patience; best 25), L-BFGS polish on the 3150 states fitted worst (30 iterations)"
-    assert training_text(polished(20, 28)).endswith("(20 iterations kept; the 8 after them undone: they raised the training loss)")
+    assert training_text(polished(20, 28)).endswith("(20 iterations kept; the 8 after them undone: they did not lower the training loss)")
     assert training_text(polished(0, 10)).endswith("(undone: the training loss did not fall)")
     assert training_text(base) == "26 epochs (stopped: patience; best 25)"
+
+
+def test_no_polish_chunk_starts_after_the_time_budget() -> None:
+    """A deadline already reached when the first chunk ends stops the polish there, kept, whatever its budget."""
+    import time
+
+    from pwconvert.pipeline.train import POLISH_CHUNK, _polish
+
+    z, labels = _linear()
+    fit = _fit_with(TrainingConfig(prototype_size=8, epochs=8, batch_size=128, seed=0, polish=0), z, labels)
+    fit.model.cached_prototypes = None  # training again: p_ij follow the heads
+    train = split_rows(np.repeat(np.arange(len(z) // 100), 100), 0.2, 0.1, 0).train
+    args = (torch.as_tensor(z[train]), torch.as_tensor(labels[train]), None, True, 60)
+    timed = _polish(copy.deepcopy(fit.model), *args, deadline=time.perf_counter())
+    untimed = _polish(fit.model, *args)
+    assert timed["kept"] and 1 <= timed["tried"] <= POLISH_CHUNK and timed["iterations"] == timed["tried"]
+    assert untimed["tried"] > POLISH_CHUNK  # without the deadline the same polish goes on

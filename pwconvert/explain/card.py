@@ -307,7 +307,7 @@ def _polish_text(polished: dict[str, Any] | None) -> str:
     if not polished["kept"]:
         outcome = "undone: the training loss did not fall"
     elif kept < tried:
-        outcome = f"{kept} iterations kept; the {tried - kept} after them undone: they raised the training loss"
+        outcome = f"{kept} iterations kept; the {tried - kept} after them undone: they did not lower the training loss"
     else:
         outcome = f"{kept} iterations"
     return f", L-BFGS polish on the {polished['rows']} states fitted worst ({outcome})"

@@ -144,9 +144,11 @@ POLISH_CHUNK = 10
 states at the others' expense is stopped, and its last chunk undone, before it spends the rest of its budget."""
 
 
-def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: torch.Tensor | None, discrete: bool, iterations: int) -> dict:
+def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: torch.Tensor | None, discrete: bool, iterations: int,
+            deadline: float | None = None) -> dict:
     """L-BFGS on the training rows the heads fit worst, in chunks of `POLISH_CHUNK` iterations; each chunk is kept only
-    if the loss on every training row fell, and the first that does not lower it is undone and ends the polish.
+    if the loss on every training row fell, and the first that does not lower it is undone and ends the polish. No
+    chunk starts after `deadline` (a `time.perf_counter()` value: the fit's `max_seconds`).
 
     "Worst" is the loss above the least it can be: for value targets, the cross-entropy less the target's own
     entropy (the KL divergence), since a near-even row's cross-entropy never reaches zero."""
@@ -175,6 +177,8 @@ def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: 
             model.heads.load_state_dict(saved)
             break
         best, kept = after, tried
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
     return {"rows": len(worst), "iterations": kept, "tried": tried, "train_loss_before": before, "train_loss_after": best,
             "kept": kept > 0}
 
@@ -229,7 +233,7 @@ def train_pwnet(
     `targets` are the black box's actions as the wrapper learns them (`ActionMap.normalized`). The stopping rule
     follows the data: after each epoch the validation loss is measured, and training ends when it has not improved
     for `patience` epochs (or after `epochs`, when fixed), within `max_steps` (and `max_seconds`, when set). The
-    epoch best on validation is kept, then polished (`_polish`) unless the time budget ran out. `start` continues
+    epoch best on validation is kept, then polished (`_polish`) while the time budget lasts. `start` continues
     from trained heads (DAgger rounds). `agent_values`: the black box's action values per state, for a value-based
     agent: the heads then learn them (`value_targets`, at `value_temperature`), and accuracy is still measured
     against the agent's action.
@@ -305,7 +309,8 @@ def train_pwnet(
             best_epoch = epoch
         polished = None
         if config.polish and stopped != "max_seconds" and len(z_train):
-            polished = _polish(model, z_fit, learned_train, features, discrete, config.polish)
+            deadline = None if config.max_seconds is None else started + config.max_seconds
+            polished = _polish(model, z_fit, learned_train, features, discrete, config.polish, deadline)
         model.eval()
         model.cache_prototypes()
         scores = {"train": fidelity(model, z_train, y_train, actions)[0], "test": fidelity(model, z[splits.test], y[splits.test], actions)[0]}
