@@ -478,9 +478,8 @@ FIGURES: list[Figure] = [
       *(J(FIDELITY, f"{case}/seeds/{trainer}_mean/{key}") for case in (CARTPOLE_PPO, LUNAR_PPO, DUELING, LUNAR_DQN)
         for trainer in ("pwconvert_first_fit", "authors_loop") for key in ("held_out", "standard_error")),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
-    F("On the DQN this run's first seed misses the time ({:.0f}x) and the mean of its {} seeds meets it ({:.0f}x); the PPO agents and the dueling "
-      "net meet it by both.",
-      speedup(LUNAR_DQN), Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)),
+    F("All four meet the time both at this run's first seed and by the mean of its {} seeds (the DQN, nearest the bound: {:.0f}x and {:.0f}x)",
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), speedup(LUNAR_DQN),
       Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds"))),
     F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
