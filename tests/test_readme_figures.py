@@ -396,7 +396,7 @@ FIGURES: list[Figure] = [
       "least {:.0%} exact on-policy agreement, or at least {:.0%} within 1% of the best action value with at least {:.0%} exact, and the "
       "30-episode reward within 5% of the black box's. Exact agreement stays under {:.0%} at every seed ({:.1%} at most); the alternative, "
       "with the reward bound, holds at {} of the {} seeds, the default training seed {} among them ({:.1%} exact, {:.1%} within 1%, {:.1f} "
-      "against {:.1f}). DAGGER.md's table shows which bound each other seed misses.",
+      "against {:.1f}).",
       J(DAGGER, f"{DQN_EXAMPLE}/prototypes"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/standard_error"),
       J(DAGGER, f"{DQN_PAPER}/over_seeds/training/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/training/standard_error"),
