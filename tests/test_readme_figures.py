@@ -199,18 +199,6 @@ def outside_bound(wrap: str) -> Calc:
     return Calc(check, (J(UNSEEN, f"{wrap}/evaluation/pwnet/mean"), J(UNSEEN, f"{wrap}/evaluation/black_box/mean")))
 
 
-def _missing_reward(seeds: list[dict]) -> dict:
-    """The one seed whose 30-episode reward misses the bound (an empty dict, to fail the comparison, if not one)."""
-    missing = [seed for seed in seeds if not seed["within_bound"]]
-    return missing[0] if len(missing) == 1 else {}
-
-
-def _dig(tree: dict, path: str) -> object:
-    for key in path.split("/"):
-        tree = tree.get(key, {}) if isinstance(tree, dict) else {}
-    return tree
-
-
 def costliest(wrap: str) -> Calc:
     """The differing episode of a wrap's reward attribution where the first different action cost the black box most."""
     return Calc(lambda episodes: min(episodes, key=lambda e: e["black_box_after"] - e["black_box_return"]),
@@ -415,11 +403,11 @@ FIGURES: list[Figure] = [
     F("It also splits each seed's 30-episode gap at every episode's first different action (`pwconvert evaluate --attribute`): at seed {}, which "
       "misses the reward bound, {:.1f} ± {:.1f} of its {:.1f} is the agent's own play after that action and {:.1f} ± {:.1f} the wrapper's later play, "
       "every one of the {} episodes differing.",
-      *(Calc(lambda seeds, path=path: _dig(_missing_reward(seeds), path), (J(DAGGER, f"{DQN_EXAMPLE}/seeds"),))
+      *(J(DAGGER, f"{DQN_EXAMPLE}/seeds/within_bound=False/{path}")  # the one seed that misses the reward bound
         for path in ("seed", "reward_attribution/first_difference/mean", "reward_attribution/first_difference/se", "on_policy/reward_difference/mean",
                      "reward_attribution/later_play/mean", "reward_attribution/later_play/se")),
-      Calc(lambda seeds: (lambda a: a["episodes"] if a["differing"] == a["episodes"] else f"{a['differing']} of {a['episodes']}")(
-          _missing_reward(seeds)["reward_attribution"]), (J(DAGGER, f"{DQN_EXAMPLE}/seeds"),))),
+      Calc(lambda a: a["episodes"] if a["differing"] == a["episodes"] else f"{a['differing']} of {a['episodes']}",
+           (J(DAGGER, f"{DQN_EXAMPLE}/seeds/within_bound=False/reward_attribution"),))),
     F("Agreement does not settle that bound: DAGGER.md also drives every round's wrapper, kept or not, through the same {} episodes, and of the "
       "{} wrappers that meet the bar's agreement part, {} meet the reward bound, their reward minus the black box's ranging from {:.1f} to {:+.1f}.",
       J(DAGGER, "episodes"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/meet_agreement_bar"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_within_bound"),
