@@ -28,7 +28,10 @@ from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.model import PWNet
 from pwconvert.progress import Progress
 
-_EVAL_CHUNK = 65536
+CHUNK_ELEMENTS = 2**21
+"""Rows x P x D per pass over many states (evaluation, the polish's loss and gradient): the heads' (P, rows, D)
+activations then stay small, so memory does not grow with the data or the prototypes, and a pass over many rows is
+faster in such blocks than in one (benchmarks/bench_passes.py)."""
 MIN_EPISODES_FOR_EPISODE_SPLIT = 5
 _BLOCKS = 10
 
@@ -94,6 +97,12 @@ def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tupl
     return torch.softmax(torch.as_tensor(values, dtype=torch.float64) / tau, dim=1).float(), tau
 
 
+def row_chunks(model: PWNet, rows: int) -> tuple[torch.Tensor, ...]:
+    """Indices 0..rows-1 in blocks of `CHUNK_ELEMENTS` // (P * D) rows."""
+    count, _, size = model.heads.w1.shape
+    return torch.arange(rows).split(max(1, CHUNK_ELEMENTS // (count * size)))
+
+
 def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: ActionMap, learned: torch.Tensor | None = None) -> tuple[float, float]:
     """(accuracy, or MSE in the env's action units, against the black box; training loss) on a split, in chunks.
 
@@ -106,10 +115,10 @@ def fidelity(model: PWNet, z: torch.Tensor, targets: torch.Tensor, actions: Acti
         low, high = torch.as_tensor(actions.space.low), torch.as_tensor(actions.space.high)
         offset, scale = torch.as_tensor(actions.offset), torch.as_tensor(actions.scale)
     with torch.no_grad():
-        for start in range(0, n, _EVAL_CHUNK):
-            values, _ = model(z[start : start + _EVAL_CHUNK])
-            target = targets[start : start + _EVAL_CHUNK]
-            goal = target if learned is None else learned[start : start + _EVAL_CHUNK]
+        for rows in row_chunks(model, n):
+            values, _ = model(z[rows])
+            target = targets[rows]
+            goal = target if learned is None else learned[rows]
             loss += float(_loss(model, values, goal, discrete)) * len(target)
             if discrete:
                 hits += float((values.argmax(dim=-1) == target).sum())
@@ -133,7 +142,18 @@ def _row_losses(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: t
     """Each row's term of `_loss`, in chunks, without gradients."""
     with torch.no_grad():
         return torch.cat([_loss(model, model(z[rows], features)[0], target[rows], discrete, per_row=True)
-                          for rows in torch.arange(len(z)).split(_EVAL_CHUNK)])
+                          for rows in row_chunks(model, len(z))])
+
+
+def _backward_mean_loss(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None, discrete: bool) -> torch.Tensor:
+    """`_loss` on all of `z`, its gradient added to the heads' `.grad`, one `row_chunks` block at a time: the same
+    mean and gradient as one pass, without one pass's memory."""
+    total = torch.zeros(())
+    for rows in row_chunks(model, len(z)):
+        loss = _loss(model, model(z[rows], features)[0], target[rows], discrete) * (len(rows) / len(z))
+        loss.backward()
+        total += loss.detach()
+    return total
 
 
 POLISH_SHARE = 0.3
@@ -161,9 +181,7 @@ def _polish(model: PWNet, z_fit: torch.Tensor, learned: torch.Tensor, features: 
 
     def closure() -> torch.Tensor:
         optimizer.zero_grad(set_to_none=True)
-        loss = _loss(model, model(z_worst, features)[0], goal, discrete)
-        loss.backward()
-        return loss
+        return _backward_mean_loss(model, z_worst, goal, features, discrete)
 
     best, kept, tried = before, 0, 0
     while tried < iterations:
