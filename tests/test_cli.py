@@ -335,3 +335,19 @@ def test_help_shows_flags_without_a_metavar_and_arguments_in_capitals(command: l
         assert usage.split()[-len(expected[command[0]].split()):] == expected[command[0]].split(), usage
     flags = [line for line in result.output.splitlines() if "--help" in line or "--trust-checkpoint" in line or "--force" in line]
     assert flags and all("<" not in line for line in flags), flags
+
+
+def test_the_peak_memory_reported_is_the_process_own_not_its_parents() -> None:
+    """A wrap started from a process that once held 2 GB (a benchmark, a notebook) reports its own peak: getrusage's
+    maxrss, on Linux, carries the parent's over into the child."""
+    import subprocess
+    import sys
+
+    child = "from pwconvert.pipeline.wrap import peak_rss_mb; print(peak_rss_mb())"
+    parent = ("import subprocess, sys\n"
+              "big = bytearray(2 * 2**30)\n"
+              "for i in range(0, len(big), 4096): big[i] = 1\n"
+              "del big\n"
+              f"print(subprocess.run([sys.executable, '-c', {child!r}], capture_output=True, text=True, check=True).stdout)")
+    done = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, check=True, timeout=120)
+    assert 10 < float(done.stdout.split()[-1]) < 1024

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import resource
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -87,6 +88,16 @@ class WrapResult:
     """Prototypes a person may misread (look-alikes, an unsure black box), as recorded with each prototype."""
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory. On Linux the address space's own high-water mark (VmHWM): getrusage's
+    maxrss also counts the parent's peak when the process was started from a large one (a benchmark, a notebook)."""
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:")) / 1024
+    except (OSError, StopIteration, ValueError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2**20 if sys.platform == "darwin" else 1024)  # bytes / KiB
+
+
 class _Stages:
     """Wall time and peak memory per stage, for the final table."""
 
@@ -101,7 +112,7 @@ class _Stages:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
-            self.peak_rss_mb[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+            self.peak_rss_mb[name] = peak_rss_mb()
 
 
 def wrap(
