@@ -28,7 +28,7 @@ from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.model import PWNet
 from pwconvert.progress import Progress
 
-CHUNK_ELEMENTS = 2**21
+CHUNK_ELEMENTS = 2_097_152  # 2**21
 """Rows x P x D per pass over many states (evaluation, the polish's loss and gradient): the heads' (P, rows, D)
 activations then stay small, so memory does not grow with the data or the prototypes, and a pass over many rows is
 faster in such blocks than in one (benchmarks/bench_passes.py)."""
