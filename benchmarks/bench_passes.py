@@ -1,12 +1,12 @@
-"""Passes over many states in blocks sized by the heads, against the fixed 65,536-row blocks they replaced:
+"""Passes over many states in row chunks sized by the heads, against the fixed 65,536-row chunks they replaced:
 
     python benchmarks/bench_passes.py     # about 6 minutes on 2 cores; writes passes.json and PASSES.md
 
 Training makes full passes over many states besides its batches: the validation pass after each epoch, the polish's
 loss and gradient on the states fitted worst (every L-BFGS evaluation), the loss on all training states after each
-polish chunk, the final accuracies. pwconvert runs them in blocks of CHUNK_ELEMENTS // (P * D) rows
-(pwconvert.pipeline.train.row_chunks); before, they ran in blocks of 65,536 rows, so the polish's gradient was one
-block up to that many rows. Both settings are measured in the same run, on the same synthetic latents (64
+polish chunk, the final accuracies. pwconvert runs them in chunks of CHUNK_ELEMENTS // (P * D) rows
+(pwconvert.pipeline.train.row_chunks); before, they ran in chunks of 65,536 rows, so the polish's gradient was one
+pass up to that many rows. Both settings are measured in the same run, on the same synthetic latents (64
 features, 4 actions, labels from a random linear map), one torch thread, as training uses:
 
 - `passes`: seconds of one gradient pass (the polish's closure) and one evaluation pass over all the rows, median of
@@ -15,7 +15,7 @@ features, 4 actions, labels from a random linear map), one torch thread, as trai
   peak resident memory, and the training loss the polish reached (the two settings sum the same function in a
   different order, so they agree to float rounding, not to the bit).
 
-A fit whose passes fit in one block either way (at most 65,536 rows and 2**21 // (P * D) rows) computes the same
+A fit whose passes fit in one chunk either way (at most 65,536 rows and 2**21 // (P * D) rows) computes the same
 numbers in both; that covers bench_fidelity's and bench_schedules' agents.
 """
 
@@ -44,12 +44,12 @@ CHUNK = training.CHUNK_ELEMENTS
 
 FEATURES, ACTIONS = 64, 4
 PREVIOUS_ROWS = 65_536
-"""The fixed block of the passes before row_chunks."""
+"""The fixed chunk of the passes before row_chunks."""
 PASSES = [(20_000, 16, 50), (140_000, 16, 50), (42_000, 64, 50), (42_000, 4, 16)]
 """(rows, prototypes P, prototype size D) for the single passes."""
 FITS = [(200_000, 16, 50), (60_000, 64, 50)]
 """(states, P, D) for the fits: 70% of the states train, 30% of those are the polish's."""
-SETTINGS = ("row_chunks", "65536-row blocks")
+SETTINGS = ("row_chunks", "65536-row chunks")
 
 
 def _setting(name: str, count: int, size: int) -> None:
@@ -96,7 +96,7 @@ def _passes(rows: int, count: int, size: int) -> dict:
     result = {"rows": rows, "prototypes": count, "prototype_size": size}
     for name in SETTINGS:
         _setting(name, count, size)
-        result[name] = {"block_rows": len(row_chunks(model, rows)[0]), "gradient_seconds": _seconds(gradient),
+        result[name] = {"chunk_rows": len(row_chunks(model, rows)[0]), "gradient_seconds": _seconds(gradient),
                         "evaluation_seconds": _seconds(lambda: fidelity(model, z, y, actions))}
     return result
 
@@ -141,21 +141,21 @@ def report(r: dict) -> str:
     m = r["machine"]
     new, old = SETTINGS
     lines = [
-        "# Passes over many states: blocks sized by the heads against 65,536-row blocks",
+        "# Passes over many states: row chunks sized by the heads against 65,536-row chunks",
         "",
         f"Measured {r['measured']} on {m['cpu']} ({m['cores']} cores), torch {m['torch']}, one thread. Rerun with "
-        f"`python benchmarks/bench_passes.py`. pwconvert's blocks hold {r['chunk_elements']:,} // (P * D) rows "
-        f"(`row_chunks`); the baseline is the fixed {r['previous_rows']:,}-row block they replaced, measured in the same run. "
+        f"`python benchmarks/bench_passes.py`. pwconvert's chunks hold {r['chunk_elements']:,} // (P * D) rows "
+        f"(`row_chunks`); the baseline is the fixed {r['previous_rows']:,}-row chunk they replaced, measured in the same run. "
         "Synthetic latents: 64 features, 4 actions.",
         "",
         "## One pass (median of 3)",
         "",
-        "| rows | P x D | block rows (ours / before) | gradient pass, ours | before | speed-up | evaluation pass, ours | before | speed-up |",
+        "| rows | P x D | chunk rows (ours / before) | gradient pass, ours | before | speed-up | evaluation pass, ours | before | speed-up |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for p in r["passes"]:
         a, b = p[new], p[old]
-        lines.append(f"| {p['rows']:,} | {p['prototypes']} x {p['prototype_size']} | {a['block_rows']:,} / {b['block_rows']:,} | "
+        lines.append(f"| {p['rows']:,} | {p['prototypes']} x {p['prototype_size']} | {a['chunk_rows']:,} / {b['chunk_rows']:,} | "
                      f"{a['gradient_seconds']:.3f} s | {b['gradient_seconds']:.3f} s | {b['gradient_seconds'] / a['gradient_seconds']:.2f}x | "
                      f"{a['evaluation_seconds']:.3f} s | {b['evaluation_seconds']:.3f} s | {b['evaluation_seconds'] / a['evaluation_seconds']:.2f}x |")
     lines += [

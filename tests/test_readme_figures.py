@@ -492,20 +492,20 @@ FIGURES: list[Figure] = [
     F("Beside a busy process, one training thread took {:.2f} s and two {:.1f} s (idle: {:.2f} and {:.2f} s)",
       J(FIDELITY, "threads/one busy process, 1 thread"), J(FIDELITY, "threads/one busy process, 2 threads"),
       J(FIDELITY, "threads/idle, 1 thread"), J(FIDELITY, "threads/idle, 2 threads")),
-    # Passes over many states in blocks (bench_passes)
-    F("run in blocks of {:,} // (P x D) rows", Const("pwconvert/pipeline/train.py", "CHUNK_ELEMENTS")),
+    # Passes over many states in row chunks (bench_passes)
+    F("run in row chunks of {:,} // (P x D) rows", Const("pwconvert/pipeline/train.py", "CHUNK_ELEMENTS")),
     F("on synthetic latents: a gradient pass over {:,} states with {} prototypes of size {} takes {:.2f} s against {:.2f} s ({:.1f}x); a fit of "
       "one epoch and a 10-iteration polish on {:,} states takes {:.1f} s against {:.1f} s ({:.1f}x) and peaks at {:.0f} MB against {:.0f} MB, and "
       "with {} prototypes on {:,} states {:.1f} s against {:.1f} s ({:.1f}x), peaking at {:.0f} MB against {:.0f} MB.",
       J(PASSES, "passes/rows=140000/rows"), J(PASSES, "passes/rows=140000/prototypes"), J(PASSES, "passes/rows=140000/prototype_size"),
-      J(PASSES, "passes/rows=140000/row_chunks/gradient_seconds"), J(PASSES, "passes/rows=140000/65536-row blocks/gradient_seconds"),
-      Ratio(J(PASSES, "passes/rows=140000/65536-row blocks/gradient_seconds"), J(PASSES, "passes/rows=140000/row_chunks/gradient_seconds")),
+      J(PASSES, "passes/rows=140000/row_chunks/gradient_seconds"), J(PASSES, "passes/rows=140000/65536-row chunks/gradient_seconds"),
+      Ratio(J(PASSES, "passes/rows=140000/65536-row chunks/gradient_seconds"), J(PASSES, "passes/rows=140000/row_chunks/gradient_seconds")),
       *(v for states in (200000, 60000) for v in (
           *((J(PASSES, f"fits/states={states}/prototypes"),) if states == 60000 else ()),
           J(PASSES, f"fits/states={states}/states"), J(PASSES, f"fits/states={states}/row_chunks/seconds"),
-          J(PASSES, f"fits/states={states}/65536-row blocks/seconds"),
-          Ratio(J(PASSES, f"fits/states={states}/65536-row blocks/seconds"), J(PASSES, f"fits/states={states}/row_chunks/seconds")),
-          J(PASSES, f"fits/states={states}/row_chunks/peak_mb"), J(PASSES, f"fits/states={states}/65536-row blocks/peak_mb")))),
+          J(PASSES, f"fits/states={states}/65536-row chunks/seconds"),
+          Ratio(J(PASSES, f"fits/states={states}/65536-row chunks/seconds"), J(PASSES, f"fits/states={states}/row_chunks/seconds")),
+          J(PASSES, f"fits/states={states}/row_chunks/peak_mb"), J(PASSES, f"fits/states={states}/65536-row chunks/peak_mb")))),
     F("16 environments stepped together reach {:.0%} (CartPole) and {:.0%} (LunarLander) of the environment's own speed with random actions, "
       "{:.1f}-{:.1f}x a naive one-environment torch loop.",
       J(RESULTS, "collection/CartPole-v1/ratio_to_raw_16_envs"), J(RESULTS, "collection/LunarLander-v3/ratio_to_raw_16_envs"),

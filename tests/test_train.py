@@ -315,21 +315,21 @@ def test_no_polish_chunk_starts_after_the_time_budget() -> None:
     assert untimed["tried"] > POLISH_CHUNK  # without the deadline the same polish goes on
 
 
-def test_passes_over_many_states_run_in_blocks_sized_by_the_heads() -> None:
+def test_passes_over_many_states_run_in_row_chunks_sized_by_the_heads() -> None:
     from pwconvert.pipeline.train import CHUNK_ELEMENTS, row_chunks
 
     def model(count: int, size: int) -> PWNet:
         return PWNet(torch.zeros(count, 8), torch.ones(1, count), (), size, 1e-5)
 
-    blocks = row_chunks(model(16, 50), 10_000)
-    assert [len(b) for b in blocks[:-1]] == [CHUNK_ELEMENTS // 800] * (len(blocks) - 1) and len(blocks) > 1
-    assert torch.equal(torch.cat(blocks), torch.arange(10_000))
-    assert len(row_chunks(model(64, 50), 10_000)[0]) == CHUNK_ELEMENTS // 3200  # more prototypes: fewer rows a block
+    chunks = row_chunks(model(16, 50), 10_000)
+    assert [len(c) for c in chunks[:-1]] == [CHUNK_ELEMENTS // 800] * (len(chunks) - 1) and len(chunks) > 1
+    assert torch.equal(torch.cat(chunks), torch.arange(10_000))
+    assert len(row_chunks(model(64, 50), 10_000)[0]) == CHUNK_ELEMENTS // 3200  # more prototypes: fewer rows a chunk
 
 
-def test_the_loss_and_gradient_in_blocks_are_the_one_pass_ones(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The polish's L-BFGS sees the same function in blocks: mean loss and gradient as one pass (to the bit in one
-    block, to float rounding in several), and so do the evaluation passes' accuracy and loss."""
+def test_the_loss_and_gradient_in_row_chunks_are_the_one_pass_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The polish's L-BFGS sees the same function in chunks: mean loss and gradient as one pass (to the bit in one
+    chunk, to float rounding in several), and so do the evaluation passes' accuracy and loss."""
     import pwconvert.pipeline.train as train_module
     from pwconvert.pipeline.train import _backward_mean_loss, _loss, fidelity, row_chunks
 
@@ -342,15 +342,15 @@ def test_the_loss_and_gradient_in_blocks_are_the_one_pass_ones(monkeypatch: pyte
     expected = [p.grad.clone() for p in model.heads.parameters()]
     evaluated = fidelity(model, z, y, ActionMap(DISCRETE))
     model.zero_grad(set_to_none=True)
-    assert len(row_chunks(model, len(z))) == 1  # one block: exactly the one pass, to the bit
+    assert len(row_chunks(model, len(z))) == 1  # one chunk: exactly the one pass, to the bit
     assert torch.equal(_backward_mean_loss(model, z, y, None, True), whole.detach())
     for got, want in zip((p.grad for p in model.heads.parameters()), expected, strict=True):
         assert torch.equal(got, want)
     model.zero_grad(set_to_none=True)
-    monkeypatch.setattr(train_module, "CHUNK_ELEMENTS", 6 * 8 * 300)  # blocks of 300 rows: 300, 300, 300, 100
+    monkeypatch.setattr(train_module, "CHUNK_ELEMENTS", 6 * 8 * 300)  # chunks of 300 rows: 300, 300, 300, 100
     assert [len(b) for b in row_chunks(model, len(z))] == [300, 300, 300, 100]
-    blocked = _backward_mean_loss(model, z, y, None, True)
-    assert float(blocked) == pytest.approx(float(whole), rel=1e-6)
+    chunked = _backward_mean_loss(model, z, y, None, True)
+    assert float(chunked) == pytest.approx(float(whole), rel=1e-6)
     for got, want in zip((p.grad for p in model.heads.parameters()), expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     accuracy, loss = fidelity(model, z, y, ActionMap(DISCRETE))

@@ -31,7 +31,7 @@ from pwconvert.progress import Progress
 CHUNK_ELEMENTS = 2_097_152  # 2**21
 """Rows x P x D per pass over many states (evaluation, the polish's loss and gradient): the heads' (P, rows, D)
 activations then stay small, so memory does not grow with the data or the prototypes, and a pass over many rows is
-faster in such blocks than in one (benchmarks/bench_passes.py)."""
+faster in such chunks than in one (benchmarks/bench_passes.py)."""
 MIN_EPISODES_FOR_EPISODE_SPLIT = 5
 _BLOCKS = 10
 
@@ -98,7 +98,7 @@ def value_targets(values: np.ndarray, rows: np.ndarray, fraction: float) -> tupl
 
 
 def row_chunks(model: PWNet, rows: int) -> tuple[torch.Tensor, ...]:
-    """Indices 0..rows-1 in blocks of `CHUNK_ELEMENTS` // (P * D) rows."""
+    """Indices 0..rows-1 in chunks of `CHUNK_ELEMENTS` // (P * D) rows."""
     count, _, size = model.heads.w1.shape
     return torch.arange(rows).split(max(1, CHUNK_ELEMENTS // (count * size)))
 
@@ -146,7 +146,7 @@ def _row_losses(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: t
 
 
 def _backward_mean_loss(model: PWNet, z: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None, discrete: bool) -> torch.Tensor:
-    """`_loss` on all of `z`, its gradient added to the heads' `.grad`, one `row_chunks` block at a time: the same
+    """`_loss` on all of `z`, its gradient added to the heads' `.grad`, one `row_chunks` chunk at a time: the same
     mean and gradient as one pass, without one pass's memory."""
     total = torch.zeros(())
     for rows in row_chunks(model, len(z)):
