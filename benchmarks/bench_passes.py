@@ -82,7 +82,6 @@ def _seconds(fn) -> float:
 
 def _passes(rows: int, count: int, size: int) -> dict:
     from pwconvert.pipeline.actions import ActionMap
-    from pwconvert.pipeline.train import _backward_mean_loss, fidelity, row_chunks
     from pwconvert.spaces import ActionSpace
 
     z, labels, _, _, model = _data(rows, count, size)
@@ -91,13 +90,13 @@ def _passes(rows: int, count: int, size: int) -> dict:
 
     def gradient() -> None:
         model.zero_grad(set_to_none=True)
-        _backward_mean_loss(model, z, y, None, True)
+        training._backward_mean_loss(model, z, y, None, True)
 
     result = {"rows": rows, "prototypes": count, "prototype_size": size}
     for name in SETTINGS:
         _setting(name, count, size)
-        result[name] = {"chunk_rows": len(row_chunks(model, rows)[0]), "gradient_seconds": _seconds(gradient),
-                        "evaluation_seconds": _seconds(lambda: fidelity(model, z, y, actions))}
+        result[name] = {"chunk_rows": len(training.row_chunks(model, rows)[0]), "gradient_seconds": _seconds(gradient),
+                        "evaluation_seconds": _seconds(lambda: training.fidelity(model, z, y, actions))}
     return result
 
 
@@ -105,15 +104,14 @@ def _fit(states: int, count: int, size: int, name: str) -> dict:
     """One fit under setting `name` (run in a fresh process, for its own peak memory)."""
     from pwconvert.manifest import TrainingConfig
     from pwconvert.pipeline.actions import ActionMap
-    from pwconvert.pipeline.train import split_rows, train_pwnet
     from pwconvert.pipeline.wrap import peak_rss_mb
     from pwconvert.spaces import ActionSpace
 
     z, labels, prototypes, weights, _ = _data(states, count, size)
-    splits = split_rows(np.repeat(np.arange(states // 1000), 1000), 0.2, 0.1, 0)
+    splits = training.split_rows(np.repeat(np.arange(states // 1000), 1000), 0.2, 0.1, 0)
     _setting(name, count, size)
     before = peak_rss_mb()
-    fit = train_pwnet(prototypes, weights, (), z, labels, splits, TrainingConfig(prototype_size=size, epochs=1, polish=10, seed=0),
+    fit = training.train_pwnet(prototypes, weights, (), z, labels, splits, TrainingConfig(prototype_size=size, epochs=1, polish=10, seed=0),
                       ActionMap(ActionSpace("discrete", ACTIONS)))
     return {"seconds": fit.seconds, "epoch_seconds": fit.history[0]["seconds"], "peak_mb": peak_rss_mb(), "peak_mb_before_fit": before,
             "polish": fit.polish, "held_out": fit.fidelity["test"]}
