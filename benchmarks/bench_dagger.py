@@ -38,7 +38,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from bench_fidelity import EPISODES, _pct, _reward, _train, _warm_up, seed_spread  # noqa: E402
-from common import EXAMPLES, example_data, machine, split_text  # noqa: E402
+from common import EXAMPLES, example_data, machine, split_text, write_results  # noqa: E402
 
 SEEDS = 5
 LONG_RUN = 300
@@ -270,9 +270,7 @@ def main() -> None:
             cases[CASES[key][0]] = run(key)
         results = {"episodes": EPISODES, "long_run": LONG_RUN, "policy_bar": POLICY_BAR, "value_bar": dict(zip(("exact", "near_tie", "with_exact"), VALUE_BAR)),
                    "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
-        path.write_text(json.dumps(results, indent=2) + "\n")
-        (HERE / "DAGGER.md").write_text(report(results))
-        print(f"wrote {path} and {HERE / 'DAGGER.md'}", flush=True)
+        print(f"wrote {path} and {write_results(path, results, report)}", flush=True)
 
 
 if __name__ == "__main__":

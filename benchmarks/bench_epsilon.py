@@ -34,7 +34,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 ENV_ID = "PWBenchFixedStartCartPole-v1"
 AGENT = EXAMPLES / "cartpole" / "agent.pt"
@@ -135,9 +135,7 @@ def main() -> None:
                 "wrap_seconds": seconds,
             }
     results["seconds"] = time.perf_counter() - started
-    (HERE / "epsilon.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "EPSILON.md").write_text(report(results))
-    print((HERE / "EPSILON.md").read_text())
+    print(write_results(HERE / "epsilon.json", results, report).read_text())
 
 
 def _reward(stats: dict | None) -> str:

@@ -22,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from bench_wrap import wrap_example  # noqa: E402
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 RESULTS = HERE / "examples.json"
 
@@ -48,9 +48,7 @@ def main() -> None:
         # the machine's 1-minute load average before and after: wall times on a shared machine depend on it
         report["load_average"] = [load_before, os.getloadavg()[0]]
         results[name] = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), **report}
-    RESULTS.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
-    (HERE / "EXAMPLES.md").write_text(report_md(results))
-    print((HERE / "EXAMPLES.md").read_text())
+    print(write_results(RESULTS, dict(sorted(results.items())), report_md).read_text())
 
 
 def _fidelity(metric: str, value: float) -> str:

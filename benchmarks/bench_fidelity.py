@@ -16,7 +16,6 @@ process.
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import subprocess
@@ -33,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))  # the dueling agent of the tests, built from the CartPole example
 
-from common import EXAMPLES, example_data, machine  # noqa: E402
+from common import EXAMPLES, example_data, machine, write_results  # noqa: E402
 from reference_trainer import accuracy, train_reference  # noqa: E402
 
 EPISODES = 30
@@ -289,8 +288,7 @@ def report(r: dict) -> str:
 
 def main() -> None:
     results = run()
-    (HERE / "fidelity.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "FIDELITY.md").write_text(report(results))
+    write_results(HERE / "fidelity.json", results, report)
     print(f"wrote {HERE / 'fidelity.json'} and {HERE / 'FIDELITY.md'}")
 
 

@@ -12,7 +12,6 @@ same LONG_RUN episodes (wrap's evaluation seeds, then more), say what a near-tie
 
 from __future__ import annotations
 
-import json
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -24,7 +23,7 @@ sys.path.insert(0, str(HERE))
 
 from bench_dagger import LONG_RUN, _difference, long_run, within_bound  # noqa: E402
 from bench_fidelity import _pct, _reward  # noqa: E402
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 CASES = {"LunarLander-v3, DQN (SB3)": ("lunarlander_dqn", "agent.zip")}
 DRAW_SEED = 0
@@ -98,8 +97,7 @@ def report(r: dict) -> str:
 
 def main() -> None:
     results = run()
-    (HERE / "near_ties.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "NEAR_TIES.md").write_text(report(results))
+    write_results(HERE / "near_ties.json", results, report)
     print(f"wrote {HERE / 'near_ties.json'} and {HERE / 'NEAR_TIES.md'}")
 
 

@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bench_inference  # noqa: E402
-from common import EXAMPLES, machine, paired  # noqa: E402
+from common import EXAMPLES, machine, paired, write_results  # noqa: E402
 
 CASES = {"cartpole": "agent.pt", "lunarlander": "agent.zip", "carracing": "agent.pt", "breakout": "agent.pt"}
 BOUNDS = {"mlp": 1.5, "pixels": 1.25}
@@ -127,9 +127,7 @@ def main() -> None:
         results[name] = measure(name, agent)
         print(json.dumps(results[name]), flush=True)
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "outputs.json"
-    out.write_text(json.dumps(results, indent=2) + "\n")
-    out.with_name("OUTPUTS.md" if out.name == "outputs.json" else f"{out.stem}.md").write_text(report(results))
-    print(f"wrote {out}")
+    print(f"wrote {out} and {write_results(out, results, report)}")
 
 
 if __name__ == "__main__":

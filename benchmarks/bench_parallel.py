@@ -33,7 +33,7 @@ sys.path.insert(0, str(HERE))
 
 from bench_examples import agent_of  # noqa: E402
 from bench_wrap import _CHILD  # noqa: E402
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 RESULTS = HERE / "parallel.json"
 PROJECTED_STATES = 10_000_000
@@ -151,9 +151,7 @@ def main() -> None:
         hashes = {json.dumps(r["content_sha256"], sort_keys=True) for r in runs.values()}
         entry.update({"same_bundle_content": len(hashes) == 1, "runs": runs})
     results[f"{mode}/{name}"] = entry
-    RESULTS.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
-    (HERE / "PARALLEL.md").write_text(report_md(results))
-    print((HERE / "PARALLEL.md").read_text())
+    print(write_results(RESULTS, dict(sorted(results.items())), report_md).read_text())
 
 
 def _loads(pairs: list[list[float]]) -> str:

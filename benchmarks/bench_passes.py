@@ -35,7 +35,7 @@ import torch
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import machine  # noqa: E402
+from common import machine, write_results  # noqa: E402
 
 from pwconvert.pipeline import train as training  # noqa: E402
 
@@ -182,8 +182,7 @@ def main() -> None:
         print(json.dumps(_fit(int(states), int(count), int(size), name)))
         return
     results = run()
-    (HERE / "passes.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "PASSES.md").write_text(report(results))
+    write_results(HERE / "passes.json", results, report)
     print(report(results))
 
 

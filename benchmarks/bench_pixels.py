@@ -17,7 +17,6 @@ depend on the trained values.
 
 from __future__ import annotations
 
-import json
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -29,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bench_inference  # noqa: E402
-from common import EXAMPLES, machine, paired  # noqa: E402
+from common import EXAMPLES, machine, paired, write_results  # noqa: E402
 
 CASES = {"carracing": "agent.pt", "breakout": "agent.pt"}
 BOUND = 1.25
@@ -100,9 +99,7 @@ def main() -> None:
             raise SystemExit(f"{bundle} is not a bundle: run `pwconvert wrap examples/{name}/{agent} examples/{name}/manifest.yaml -o {out}` first")
         print(f"{name} ...", flush=True)
         results[name] = measure(name, agent, bundle)
-    (HERE / "pixels.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "PIXELS.md").write_text(report(results))
-    print((HERE / "PIXELS.md").read_text())
+    print(write_results(HERE / "pixels.json", results, report).read_text())
 
 
 def report(r: dict) -> str:

@@ -27,7 +27,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 SELECTORS = ("class_mean", "confident")
 DEFAULT = {"cartpole": "agent.pt", "lunarlander": "agent.zip", "lunarlander_dqn": "agent.zip"}
@@ -170,9 +170,7 @@ def main() -> None:
         print(f"{name} ...", flush=True)
         entry = _example(name, DEFAULT.get(name) or next(p.name for p in (EXAMPLES / name).glob("agent.*")), args.seeds)
         results["examples"][name] = {"measured": datetime.now(timezone.utc).isoformat(timespec="seconds"), "machine": machine(), **entry}
-    path.write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "PROTOTYPES.md").write_text(report(results))
-    print((HERE / "PROTOTYPES.md").read_text())
+    print(write_results(path, results, report).read_text())
 
 
 if __name__ == "__main__":

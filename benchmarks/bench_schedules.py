@@ -24,7 +24,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 from bench_fidelity import _cases, _pct, _train, _warm_up, seed_spread  # noqa: E402
-from common import example_data, machine  # noqa: E402
+from common import example_data, machine, write_results  # noqa: E402
 
 SEEDS = 10
 SCHEDULES: dict[str, dict] = {
@@ -94,8 +94,7 @@ def report(r: dict) -> str:
 
 def main() -> None:
     results = run()
-    (HERE / "schedules.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "SCHEDULES.md").write_text(report(results))
+    write_results(HERE / "schedules.json", results, report)
     print(report(results))
 
 

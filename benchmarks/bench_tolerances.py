@@ -22,7 +22,6 @@ d(sim)/d(d^2) exceeds about 100). Beside them: the largest share of the export t
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from datetime import datetime, timezone
@@ -33,7 +32,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 STEPS = {"carracing": 600, "breakout": 800}
 """Collection budgets of the pixel examples (CarRacing renders about 150 frames a second); the others: DEFAULT_STEPS."""
@@ -208,9 +207,7 @@ def main() -> None:
     results["worst_component_error"] = worst
     results["headroom"] = COMPONENT_ERROR / worst["onnx_vs_torch"]
     results["benchmark_seconds"] = time.perf_counter() - started
-    (HERE / "tolerances.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "TOLERANCES.md").write_text(report(results))
-    print((HERE / "TOLERANCES.md").read_text())
+    print(write_results(HERE / "tolerances.json", results, report).read_text())
 
 
 def report(r: dict) -> str:

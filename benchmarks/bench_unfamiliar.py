@@ -12,7 +12,6 @@ threshold). The black box plays the same seeds under the same condition, for its
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import tempfile
 import time
@@ -24,7 +23,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import EXAMPLES, machine  # noqa: E402
+from common import EXAMPLES, machine, write_results  # noqa: E402
 
 EPISODES = 20
 WIND = {"enable_wind": True, "wind_power": 15.0, "turbulence_power": 1.5}
@@ -102,9 +101,7 @@ def main() -> None:
             bundle = wrap(EXAMPLES / name / agent, EXAMPLES / name / "manifest.yaml", out).bundle
             results[name] = measure(name, bundle)
     results["seconds"] = time.perf_counter() - started
-    (HERE / "unfamiliar.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "UNFAMILIAR.md").write_text(report(results))
-    print((HERE / "UNFAMILIAR.md").read_text())
+    print(write_results(HERE / "unfamiliar.json", results, report).read_text())
 
 
 def report(r: dict) -> str:

@@ -31,7 +31,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import machine, split_text  # noqa: E402
+from common import machine, split_text, write_results  # noqa: E402
 
 CHECK_EVERY = 5000
 OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "gamma": 0.99,
@@ -286,8 +286,7 @@ def main() -> None:
             print(f"{name} ...", flush=True)
             results["agents"][name] = measure(name, Path(folder), trained)
     results["agents"] = {name: results["agents"][name] for name in names if name in results["agents"]}
-    path.write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "UNSEEN.md").write_text(report(results))
+    write_results(path, results, report)
     print(report(results))
 
 

@@ -1,7 +1,8 @@
-"""Shared helpers for the benchmarks: the machine's description, timing, and the example data."""
+"""Shared helpers for the benchmarks: the machine's description, timing, the example data, and writing results."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import time
@@ -148,3 +149,12 @@ def split_text(attribution: dict | None) -> str:
     if (figures := split_figures(attribution)) is None:
         return f"unavailable: {attribution['unavailable']}"
     return "first different action {}; later play {} ({})".format(*figures)
+
+
+def write_results(path: Path, results: dict, report: Callable[[dict], str]) -> Path:
+    """`results` as JSON at `path`, and `report(results)` beside it as the upper-cased stem's Markdown (fidelity.json,
+    FIDELITY.md): every figure in a doc is rewritten from the JSON it came from. Returns the Markdown's path."""
+    path.write_text(json.dumps(results, indent=2) + "\n")
+    markdown = path.with_name(path.stem.upper() + ".md")
+    markdown.write_text(report(results))
+    return markdown

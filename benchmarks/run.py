@@ -21,7 +21,7 @@ import bench_collection  # noqa: E402
 import bench_inference  # noqa: E402
 import bench_training  # noqa: E402
 import bench_wrap  # noqa: E402
-from common import machine  # noqa: E402
+from common import machine, write_results  # noqa: E402
 
 
 def main() -> None:
@@ -37,8 +37,7 @@ def main() -> None:
     print("training ...", flush=True)
     results["training"] = bench_training.run()
     results["benchmark_seconds"] = time.perf_counter() - started
-    (HERE / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (HERE / "RESULTS.md").write_text(report(results))
+    write_results(HERE / "results.json", results, report)
     print(f"wrote {HERE / 'results.json'} and {HERE / 'RESULTS.md'} in {results['benchmark_seconds']:.0f} s")
 
 
