@@ -38,7 +38,12 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path, wide_conso
     assert meta["metrics"]["export"]["max_abs_diff"]["similarities"] < 1e-3
     evaluation = meta["metrics"]["evaluation"]  # every CartPole episode ends, so every one is paired
     assert evaluation["reward_difference"]["episodes"] == evaluation["episodes"]
-    assert "| reward, this bundle minus the black box (paired by seed) |" in (bundle_dir / "README.md").read_text()
+    card = (bundle_dir / "README.md").read_text()
+    assert "| reward, this bundle minus the black box (paired by seed) |" in card
+    score = evaluation["on_policy"]  # where the bundle disagrees, its worst episodes are named in bundle.json and the card
+    assert score["se"] >= 0 and bool(score["worst_episodes"]) == (score["value"] < 1)
+    assert all(evaluation["seed"] <= w["seed"] < evaluation["seed"] + evaluation["episodes"] for w in score["worst_episodes"])
+    assert ("worst of 30 episodes" in card) == bool(score["worst_episodes"])
 
     manifest = load_manifest(EXAMPLE_MANIFEST)
     bundle = Bundle.load(bundle_dir)

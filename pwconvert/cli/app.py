@@ -142,7 +142,7 @@ def wrap(
 
 
 def _wrap_table(result: Any) -> Table:
-    from pwconvert.explain.card import difference_text
+    from pwconvert.explain.card import difference_text, on_policy_text, worst_episodes_row
 
     table = Table(title="pwconvert wrap", show_header=True, header_style="bold")
     table.add_column("measure")
@@ -151,9 +151,11 @@ def _wrap_table(result: Any) -> Table:
     if result.evaluation:  # the headline: fidelity where the bundle itself drives
         ev = result.evaluation
         score = ev["on_policy"]
-        table.add_row(f"[bold]on-policy {result.metric}[/] (bundle drives, {score['states']} states)", f"[bold]{as_text(score['value'])}[/]")
+        table.add_row(f"[bold]on-policy {result.metric}[/] (bundle drives, {score['states']} states)", f"[bold]{on_policy_text(score)}[/]")
         if "near_tie" in score:
             table.add_row(f"  within {100 * score['near_tie_margin']:.0f}% of the best action value", f"{100 * score['near_tie']:.2f}%")
+        if worst := worst_episodes_row(score, ev["episodes"]):
+            table.add_row(f"  {worst[0]}", worst[1])
         explored = f", epsilon {ev['epsilon']:g}" if ev.get("epsilon") else ""
         table.add_row(f"reward, bundle ({ev['episodes']} episodes{explored})", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")

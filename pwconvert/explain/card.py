@@ -59,6 +59,27 @@ def fidelity_text(value: float | None, metric: str) -> str:
     return f"{100 * value:.2f}%" if metric == "accuracy" else f"{value:.4g}"
 
 
+def on_policy_text(score: dict[str, Any]) -> str:
+    """`89.54% ± 1.20%`: the on-policy figure, with its standard error (episodes as the units) where measured."""
+    text = fidelity_text(score["value"], score["metric"])
+    return f"{text} ± {fidelity_text(score['se'], score['metric'])}" if "se" in score else text
+
+
+def worst_episodes_row(score: dict[str, Any], episodes: int) -> tuple[str, str] | None:
+    """(measure, value): how much of the on-policy shortfall its worst episodes hold, and their seeds to replay them
+    (pipeline.fidelity.worst_episodes); None where nothing falls short or it was not measured."""
+    worst = score.get("worst_episodes")
+    if not worst:
+        return None
+    metric = score["metric"]
+    detail = "; ".join(f"seed {w['seed']}: {fidelity_text(w['value'], metric)} over {w['states']} states" for w in worst)
+    if metric == "accuracy":  # counts: a handful of disagreements in all is not a pattern
+        held, total = (round(sum((1 - w["value"]) * w["states"] for w in worst)), round((1 - score["value"]) * score["states"]))
+        return f"its disagreements in its {len(worst)} worst of {episodes} episodes", f"{held} of {total} ({detail})"
+    return (f"its squared error in its {len(worst)} worst of {episodes} episodes",
+            f"{100 * sum(w['share'] for w in worst):.0f}% ({detail})")
+
+
 def render_model_card(meta: dict[str, Any]) -> str:
     fid = meta["metrics"]["fidelity"]
     metric = fid["metric"]
@@ -277,9 +298,11 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
     rows = []
     if evaluation.get("on_policy"):
         score = evaluation["on_policy"]
-        rows.append((f"**{metric} vs black box on the states this bundle visits** ({score['states']} states)", f"**{fidelity_text(score['value'], metric)}**"))
+        rows.append((f"**{metric} vs black box on the states this bundle visits** ({score['states']} states)", f"**{on_policy_text(score)}**"))
         if "near_tie" in score:
             rows.append((f"its action within {100 * score['near_tie_margin']:.0f}% of the black box's best action value", fidelity_text(score["near_tie"], "accuracy")))
+        if worst := worst_episodes_row(score, evaluation["episodes"]):
+            rows.append(worst)
     rows += [
         (f"{metric} vs black box, held-out black-box episodes", fidelity_text(fid.get("test"), metric)),
         (f"{metric} vs black box, training episodes", fidelity_text(fid.get("train"), metric)),

@@ -30,13 +30,17 @@ def near_tie_agreement(values: np.ndarray, chosen: np.ndarray, start: int = 0) -
 
 
 def on_policy(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, outputs: np.ndarray | None, q_values: bool,
-              episode: np.ndarray | None = None) -> dict[str, Any]:
+              episode: np.ndarray | None = None, seeds: np.ndarray | None = None) -> dict[str, Any]:
     """The wrapper's actions against the black box's on the same (wrapper-visited) states; with each state's
-    `episode`, also the figure's standard error ("se")."""
+    `episode`, also the figure's standard error ("se"), and with the episodes' `seeds`, the episodes that hold the
+    most of its shortfall ("worst_episodes", `worst_episodes`)."""
     terms = space.fidelity_terms(chosen, reference)
-    result: dict[str, Any] = {"metric": "accuracy" if space.discrete else "mse", "value": float(np.mean(terms)), "states": int(len(chosen))}
+    metric = "accuracy" if space.discrete else "mse"
+    result: dict[str, Any] = {"metric": metric, "value": float(np.mean(terms)), "states": int(len(chosen))}
     if episode is not None:
         result["se"] = clustered_se(terms, episode)
+        if seeds is not None:
+            result["worst_episodes"] = worst_episodes(terms, metric, episode, seeds)
     if q_values and space.discrete and outputs is not None:
         result["near_tie"] = near_tie_agreement(outputs, chosen, space.start)
         result["near_tie_margin"] = NEAR_TIE
@@ -52,6 +56,28 @@ def clustered_se(terms: np.ndarray, episode: np.ndarray) -> float:
     mean = float(np.mean(terms))
     residuals = np.bincount(cluster, weights=terms - mean, minlength=len(ids))
     return float(np.sqrt(len(ids) / (len(ids) - 1) * np.sum(residuals ** 2)) / len(terms))
+
+
+WORST_EPISODES = 3
+"""Episodes named where the wrapper disagrees most."""
+
+
+def worst_episodes(terms: np.ndarray, metric: str, episode: np.ndarray, seeds: np.ndarray, count: int = WORST_EPISODES) -> list[dict[str, Any]]:
+    """The `count` episodes holding the most of the figure's shortfall (disagreeing states for accuracy, squared
+    error for MSE), most first: each one's seed, states, own figure and share of the whole shortfall. A pooled
+    figure over few episodes can rest on one long episode the wrapper spends in a state it gets wrong (a lander that
+    never comes to rest, a pole it keeps balancing off-centre); its seed replays it. Empty where there is no
+    shortfall."""
+    shortfall = 1.0 - terms if metric == "accuracy" else terms
+    ids = np.asarray(episode, np.int64)
+    per_episode = np.bincount(ids, weights=shortfall, minlength=len(seeds))
+    total = float(per_episode.sum())
+    if total <= 0:
+        return []
+    states = np.bincount(ids, minlength=len(seeds))
+    figure = np.bincount(ids, weights=terms, minlength=len(seeds)) / np.maximum(states, 1)
+    order = [e for e in np.argsort(-per_episode, kind="stable")[:count] if per_episode[e] > 0]
+    return [{"seed": int(seeds[e]), "states": int(states[e]), "value": float(figure[e]), "share": min(1.0, float(per_episode[e] / total))} for e in order]
 
 
 def better(metric: str, score: float, best: float | None) -> bool:

@@ -311,7 +311,8 @@ def _evaluate(graph: bytes, black_box: BlackBox, manifest: Manifest, actions: Ac
         "black_box": theirs.return_stats(),
         "reward_difference": ours.return_difference(theirs),
         "fidelity_on_visited": actions.space.fidelity(ours.actions, ours.extras["reference"]),
-        "on_policy": on_policy(actions.space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values),
+        "on_policy": on_policy(actions.space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values,
+                               ours.episode, ours.episode_seeds),
         "visited_states": len(ours),
         "unfamiliar_rate": float(np.mean(ours.extras["familiarity"] < threshold)),
     }
