@@ -53,7 +53,7 @@ def test_an_episode_with_one_different_action_is_all_the_black_boxs_own_play_aft
     result = attribution.attribute_rewards(env, theirs_policy, ours, theirs)
     assert schema_errors({"pwconvert_evaluation": 1, "bundle": "b", "env": env.id, "episodes": 4, "seed": 77, "states": len(ours), "bundle_reward": {"mean": 0, "se": 0, "returns": [0.0]},
                           "unfamiliar_rate": None, "agent": {"file": "a", "sha256": "0" * 64, "is_source": True}, "black_box_reward": {"mean": 0, "se": 0, "returns": [0.0]},
-                          "fidelity": {"metric": "accuracy", "value": 1.0, "on": "s"}, "reward_attribution": result}, "evaluation") == []
+                          "fidelity": {"metric": "accuracy", "value": 1.0, "states": len(ours), "on": "s"}, "reward_attribution": result}, "evaluation") == []
     different = (ours.actions != ours.extras["reference"]) & (~ours.explored if ours.explored is not None else True)
     flips = np.bincount(ours.episode[different], minlength=4)
     records = {r["episode"]: r for r in result["per_episode"]}

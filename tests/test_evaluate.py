@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -39,6 +40,7 @@ def test_default_evaluation_reproduces_wraps_figures(example_wrap, bundle_copy: 
     wrapped = example_wrap.evaluation
     assert result["bundle_reward"]["mean"] == wrapped["pwnet"]["mean"] and result["black_box_reward"]["mean"] == wrapped["black_box"]["mean"]
     assert result["fidelity"]["value"] == wrapped["fidelity_on_visited"] and result["unfamiliar_rate"] == wrapped["unfamiliar_rate"]
+    assert {k: v for k, v in result["fidelity"].items() if k != "on"} == wrapped["on_policy"]  # its error and worst episodes as wrap gave them
 
 
 def test_recording_rehashes_the_bundle(bundle_copy: Path, wide_console: None) -> None:
@@ -50,6 +52,7 @@ def test_recording_rehashes_the_bundle(bundle_copy: Path, wide_console: None) ->
     assert after["files"]["README.md"] != before["files"]["README.md"]
     card = (bundle_copy / "README.md").read_text()
     assert "Latest `pwconvert evaluate` (3 episodes" in card and "this bundle minus the black box: " in card
+    assert re.search(r"; accuracy \d+\.\d\d% ± \d+\.\d\d% on the visited states", card)  # with its standard error
     report = validate_bundle(bundle_copy)
     assert report.passed, report.text()
     assert not list(bundle_copy.glob(".*.new"))

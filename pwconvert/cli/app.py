@@ -213,7 +213,7 @@ def evaluate(
     """Reward of the bundle's ONNX policy (and, with --agent, of the black box on the same seeds) and fidelity."""
     import json
 
-    from pwconvert.explain.card import attribution_rows, difference_text
+    from pwconvert.explain.card import attribution_rows, difference_text, on_policy_text, worst_episodes_row
     from pwconvert.pipeline.evaluate import RECORDED, evaluate_bundle
 
     _check_bundle(bundle)
@@ -237,7 +237,11 @@ def evaluate(
             for name, value in attribution_rows(result["reward_attribution"]):
                 table.add_row(name, value)
         fid = result["fidelity"]
-        table.add_row(f"{fid['metric']} vs black box, visited states", f"{100 * fid['value']:.2f}%" if fid["metric"] == "accuracy" else f"{fid['value']:.4g}")
+        table.add_row(f"{fid['metric']} vs black box, visited states", on_policy_text(fid))
+        if "near_tie" in fid:
+            table.add_row(f"  within {100 * fid['near_tie_margin']:.0f}% of the best action value", f"{100 * fid['near_tie']:.2f}%")
+        if worst := worst_episodes_row(fid, result["episodes"]):
+            table.add_row(f"  {worst[0]}", worst[1])
     if result["unfamiliar_rate"] is not None:
         table.add_row("states flagged unfamiliar", f"{100 * result['unfamiliar_rate']:.1f}%")
     table.add_row("states visited", str(result["states"]))

@@ -151,7 +151,7 @@ def render_model_card(meta: dict[str, Any]) -> str:
             line += f" against the black box's {score_text(latest['black_box_reward'])}"
             if "reward_difference" in latest:
                 line += f" (paired by seed, this bundle minus the black box: {difference_text(latest['reward_difference'])}{_split_text(latest.get('reward_attribution'))})"
-            line += f"; {latest['fidelity']['metric']} {fidelity_text(latest['fidelity']['value'], latest['fidelity']['metric'])} on the visited states"
+            line += f"; {latest['fidelity']['metric']} {on_policy_text(latest['fidelity'])} on the visited states"
         lines += ["", line + "."]
     familiarity = meta.get("familiarity")
     if familiarity:

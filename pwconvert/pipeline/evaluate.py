@@ -19,6 +19,7 @@ from pwconvert.errors import BundleError
 from pwconvert.manifest import AgentSpec, EnvSpec
 from pwconvert.pipeline.attribution import attribute_rewards
 from pwconvert.pipeline.collect import Trajectories, labelled, run_episodes
+from pwconvert.pipeline.fidelity import on_policy
 from pwconvert.pipeline.package import refresh
 from pwconvert.progress import Progress, status
 from pwconvert.runtime import Bundle
@@ -95,7 +96,7 @@ def evaluate_bundle(
         if theirs_policy is not None:
             theirs = run_episodes(env, theirs_policy, seed=seed, episodes=episodes, num_envs=NUM_ENVS, progress=bar, keep_obs=False,
                                   epsilon=epsilon, processes=processes)
-            result.update(_against_black_box(Path(agent), bundle, ours, theirs))
+            result.update(_against_black_box(Path(agent), bundle, black_box, ours, theirs))
     if attribute:  # after the evaluation's bar: one live display at a time
         with Progress("replaying", total=episodes, enabled=show_progress) as replaying:
             result["reward_attribution"] = attribute_rewards(env, theirs_policy, ours, theirs, replaying)
@@ -120,13 +121,15 @@ def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Pat
     return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize, env=EnvSpec.from_json(bundle.meta["env"]))
 
 
-def _against_black_box(agent: Path, bundle: Bundle, ours: Trajectories, theirs: Trajectories) -> dict[str, Any]:
-    """The black box's file, its reward on the bundle's seeds, the paired difference, and the bundle's fidelity."""
-    metric = "accuracy" if bundle.action_space.discrete else "mse"
+def _against_black_box(agent: Path, bundle: Bundle, black_box, ours: Trajectories, theirs: Trajectories) -> dict[str, Any]:
+    """The black box's file, its reward on the bundle's seeds, the paired difference, and the bundle's fidelity as
+    wrap reports it (pipeline.fidelity.on_policy)."""
     digest = sha256_file(agent)
+    score = on_policy(bundle.action_space, ours.actions, ours.extras["reference"], ours.extras["reference_outputs"], black_box.q_values,
+                      ours.episode, ours.episode_seeds)
     return {
         "agent": {"file": agent.name, "sha256": digest, "is_source": digest == bundle.meta["source_agent"]["sha256"]},
         "black_box_reward": _rewards(theirs),
         "reward_difference": ours.return_difference(theirs),
-        "fidelity": {"metric": metric, "value": bundle.action_space.fidelity(ours.actions, ours.extras["reference"]), "on": "states the bundle visits"},
+        "fidelity": {**score, "on": "states the bundle visits"},
     }
