@@ -234,6 +234,16 @@ def pool_speedup(example: str) -> Calc:
     return Ratio(J(PIXELS, f"{example}/batch_1/one_thread/bundle_us"), J(PIXELS, f"{example}/batch_1/pool/bundle_us"))
 
 
+def worst_episodes(example: str) -> tuple[Value, ...]:
+    """An example's on-policy disagreements held by its worst episodes, all of them, how many episodes those are, of
+    how many, and the longest one's states (pipeline.fidelity.worst_episodes, counted as the card counts them)."""
+    score = f"{example}/evaluation/on_policy"
+    worst = J(EXAMPLES, f"{score}/worst_episodes")
+    return (Calc(lambda ws: round(sum((1 - w["value"]) * w["states"] for w in ws)), (worst,)),
+            Calc(lambda v, n: round((1 - v) * n), (J(EXAMPLES, f"{score}/value"), J(EXAMPLES, f"{score}/states"))),
+            Calc(len, (worst,)), J(EXAMPLES, f"{example}/evaluation/episodes"), Calc(lambda ws: max(w["states"] for w in ws), (worst,)))
+
+
 # ---------------------------------------------------------------------------------------------------------- the mapping
 
 
@@ -320,6 +330,8 @@ FIGURES: list[Figure] = [
       J(EXAMPLES, "lunarlander_dqn/evaluation/on_policy/near_tie_margin"), J(EXAMPLES, "lunarlander_dqn/evaluation/pwnet/mean"),
       J(EXAMPLES, "lunarlander_dqn/evaluation/black_box/mean"), J(EXAMPLES, "lunarlander_dqn/evaluation/episodes"),
       Minutes(J(EXAMPLES, "lunarlander_dqn/wall_seconds"))),
+    F("On the LunarLander DQN example, {} of the {} states where the bundle disagrees with the agent fall in {} of the {} evaluation episodes, "
+      "the longest of them {} steps", *worst_episodes("lunarlander_dqn")),
     F("TorchScript CNN on the raw 96x96 RGB frame ({:.1f} MB)", Size("examples/carracing/agent.pt", "MB")),
     F("the CNN alone is the black box (saved only if it scores at least {:.0%} of the driver's reward)",
       Code("examples/carracing/train_agent.py", r"np\.mean\(cnn_rewards\) < ([0-9.]+) \* np\.mean\(driver_rewards\)")),
