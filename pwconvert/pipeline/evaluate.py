@@ -11,7 +11,7 @@ rewards compare. The result is recorded in the bundle's metrics (re-hashed).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,9 @@ from pwconvert.pipeline.package import refresh
 from pwconvert.progress import Progress, status
 from pwconvert.runtime import Bundle
 from pwconvert.runtime.integrity import sha256_file
+
+if TYPE_CHECKING:
+    from pwconvert.agents import BlackBox
 
 EVALUATION_FORMAT = 1
 NUM_ENVS = 16
@@ -121,7 +124,7 @@ def _black_box(agent: Path, bundle: Bundle, trust: bool, vecnormalize: str | Pat
     return load_black_box(agent, spec, bundle.observation_space, trust, vecnormalize, env=EnvSpec.from_json(bundle.meta["env"]))
 
 
-def _against_black_box(agent: Path, bundle: Bundle, black_box, ours: Trajectories, theirs: Trajectories) -> dict[str, Any]:
+def _against_black_box(agent: Path, bundle: Bundle, black_box: BlackBox, ours: Trajectories, theirs: Trajectories) -> dict[str, Any]:
     """The black box's file, its reward on the bundle's seeds, the paired difference, and the bundle's fidelity as
     wrap reports it (pipeline.fidelity.on_policy)."""
     digest = sha256_file(agent)

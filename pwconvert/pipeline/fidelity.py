@@ -33,7 +33,7 @@ def on_policy(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, out
               episode: np.ndarray | None = None, seeds: np.ndarray | None = None) -> dict[str, Any]:
     """The wrapper's actions against the black box's on the same (wrapper-visited) states; with each state's
     `episode`, also the figure's standard error ("se"), and with the episodes' `seeds`, the episodes that hold the
-    most of its shortfall ("worst_episodes", `worst_episodes`)."""
+    most of its shortfall ("worst_episodes")."""
     terms = space.fidelity_terms(chosen, reference)
     metric = "accuracy" if space.discrete else "mse"
     result: dict[str, Any] = {"metric": metric, "value": float(np.mean(terms)), "states": int(len(chosen))}
@@ -64,10 +64,9 @@ WORST_EPISODES = 3
 
 def worst_episodes(terms: np.ndarray, metric: str, episode: np.ndarray, seeds: np.ndarray, count: int = WORST_EPISODES) -> list[dict[str, Any]]:
     """The `count` episodes holding the most of the figure's shortfall (disagreeing states for accuracy, squared
-    error for MSE), most first: each one's seed, states, own figure and share of the whole shortfall. A pooled
-    figure over few episodes can rest on one long episode the wrapper spends in a state it gets wrong (a lander that
-    never comes to rest, a pole it keeps balancing off-centre); its seed replays it. Empty where there is no
-    shortfall."""
+    error for MSE), most first: each one's seed, states, own figure and share of the whole shortfall. A figure
+    pooled over few episodes can rest on one long episode that the wrapper spends where it gets the black box wrong
+    (a lander on its legs that never comes to rest); its seed replays it. Empty where there is no shortfall."""
     shortfall = 1.0 - terms if metric == "accuracy" else terms
     ids = np.asarray(episode, np.int64)
     per_episode = np.bincount(ids, weights=shortfall, minlength=len(seeds))
