@@ -141,8 +141,18 @@ def wrap(
         out.print(hint, highlight=False, markup=False, soft_wrap=True)
 
 
+def _add_on_policy_details(table: Table, score: dict[str, Any], episodes: int) -> None:
+    """The rows under an on-policy figure (wrap's and evaluate's tables): near-tie agreement, worst episodes."""
+    from pwconvert.explain.card import worst_episodes_row
+
+    if "near_tie" in score:
+        table.add_row(f"  within {100 * score['near_tie_margin']:.0f}% of the best action value", f"{100 * score['near_tie']:.2f}%")
+    if worst := worst_episodes_row(score, episodes):
+        table.add_row(f"  {worst[0]}", worst[1])
+
+
 def _wrap_table(result: Any) -> Table:
-    from pwconvert.explain.card import difference_text, on_policy_text, worst_episodes_row
+    from pwconvert.explain.card import difference_text, on_policy_text
 
     table = Table(title="pwconvert wrap", show_header=True, header_style="bold")
     table.add_column("measure")
@@ -152,10 +162,7 @@ def _wrap_table(result: Any) -> Table:
         ev = result.evaluation
         score = ev["on_policy"]
         table.add_row(f"[bold]on-policy {result.metric}[/] (bundle drives, {score['states']} states)", f"[bold]{on_policy_text(score)}[/]")
-        if "near_tie" in score:
-            table.add_row(f"  within {100 * score['near_tie_margin']:.0f}% of the best action value", f"{100 * score['near_tie']:.2f}%")
-        if worst := worst_episodes_row(score, ev["episodes"]):
-            table.add_row(f"  {worst[0]}", worst[1])
+        _add_on_policy_details(table, score, ev["episodes"])
         explored = f", epsilon {ev['epsilon']:g}" if ev.get("epsilon") else ""
         table.add_row(f"reward, bundle ({ev['episodes']} episodes{explored})", f"{ev['pwnet']['mean']:.2f} ± {ev['pwnet']['se']:.2f}")
         table.add_row("reward, black box (same seeds)", f"{ev['black_box']['mean']:.2f} ± {ev['black_box']['se']:.2f}")
@@ -213,7 +220,7 @@ def evaluate(
     """Reward of the bundle's ONNX policy (and, with --agent, of the black box on the same seeds) and fidelity."""
     import json
 
-    from pwconvert.explain.card import attribution_rows, difference_text, on_policy_text, worst_episodes_row
+    from pwconvert.explain.card import attribution_rows, difference_text, on_policy_text
     from pwconvert.pipeline.evaluate import RECORDED, evaluate_bundle
 
     _check_bundle(bundle)
@@ -238,10 +245,7 @@ def evaluate(
                 table.add_row(name, value)
         fid = result["fidelity"]
         table.add_row(f"{fid['metric']} vs black box, visited states", on_policy_text(fid))
-        if "near_tie" in fid:
-            table.add_row(f"  within {100 * fid['near_tie_margin']:.0f}% of the best action value", f"{100 * fid['near_tie']:.2f}%")
-        if worst := worst_episodes_row(fid, result["episodes"]):
-            table.add_row(f"  {worst[0]}", worst[1])
+        _add_on_policy_details(table, fid, result["episodes"])
     if result["unfamiliar_rate"] is not None:
         table.add_row("states flagged unfamiliar", f"{100 * result['unfamiliar_rate']:.1f}%")
     table.add_row("states visited", str(result["states"]))
