@@ -78,7 +78,7 @@ def _seed(data, seed: int, black_box) -> dict:
             score = on_policy
         else:
             score = _scored(data, long_run(wrapper_policy(model, data.black_box, data.actions), data.manifest, EPISODES), theirs)
-        every_round.append({"round": measured["round"], "measured": {key: measured[key] for key in ("value", "se", "near_tie") if key in measured},
+        every_round.append({"round": measured["round"], "measured": {key: measured[key] for key in ("value", "se", "near_tie", "per_episode") if key in measured},
                             "evaluation": score})
     return {"seed": seed, "kept_round": rounds.kept, "rounds": len(rounds.rounds), "held_out": rounds.trained.fidelity["test"],
             "training": rounds.trained.fidelity["train"],
@@ -241,13 +241,17 @@ def _every_round_table(c: dict, episodes: int, value_based: bool) -> list[str]:
                                                          f"{e['of_them_difference']['max']:+.1f}")
     lines = ["", f"Every round's wrapper, kept or not, on the same {episodes} evaluation episodes: of {e['wrappers']} wrappers, "
              f"{e['meet_agreement_bar']} meet the bar's agreement part, and of those {e['of_them_within_bound']} meet the reward bound{spread}. "
-             "\"DAgger measured\" is the round's own measurement on its few fresh episodes, the one that picks the kept round.", "",
+             "\"DAgger measured\" is the round's own measurement on its few fresh episodes: first the mean of their agreements, "
+             "each episode weighing the same, which picks the kept round and ends the rounds, then the agreement pooled over their states "
+             "(in a case measured before DAgger compared rounds by the mean, the pooled figure alone, which did both).", "",
              "| training seed | round | kept | DAgger measured | on-policy accuracy | within 1% of best value | minus the black box | within 5% | meets the bar |",
              "|---|---|---|---|---|---|---|---|---|"]
     for s in c["seeds"]:
         for r in s.get("every_round", []):
             measured, score = r["measured"], r["evaluation"]
-            seen = _pct(measured["value"]) + (f" ({_pct(measured['near_tie'])} within 1%)" if "near_tie" in measured else "")
+            pooled = [f"pooled {_pct(measured['value'])}"] if "per_episode" in measured else []
+            within = [f"{_pct(measured['near_tie'])} within 1%"] if "near_tie" in measured else []
+            seen = _pct(measured.get("per_episode", measured)["value"]) + (f" ({', '.join(pooled + within)})" if pooled + within else "")
             lines.append(f"| {s['seed']} | {r['round']} | {'yes' if r['round'] == s['kept_round'] else ''} | {seen} | {_pct(score['value'])} | "
                          f"{_pct(score['near_tie']) if value_based else '-'} | {_difference(score['reward_difference'])} | "
                          f"{'yes' if r['within_bound'] else 'no'} | {'yes' if r['meets_bar'] else 'no'} |")

@@ -14,10 +14,11 @@ import yaml
 from conftest import ROOT
 
 from pwconvert.manifest import load_manifest
-from pwconvert.pipeline.fidelity import clustered_se
+from pwconvert.pipeline.fidelity import clustered_se, per_episode
 from pwconvert.pipeline.train import Splits
 from pwconvert.pipeline.wrap import wrap
 from pwconvert.runtime.integrity import MODEL_CARD
+from pwconvert.spaces import ActionSpace
 
 DQN = ROOT / "examples" / "lunarlander_dqn"
 
@@ -70,14 +71,16 @@ class _Visited:
 
 
 def _scripted_dagger(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float = 0.0, fits: list | None = None,
-                     on_measured=None):
-    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se.
+                     on_measured=None, pooled: list[float] | None = None):
+    """dagger() with the driving, the scoring and the retraining replaced: round r measures agreement[r] +- se as the
+    mean over its episodes, and pooled[r] (agreement[r] unless given) over its states.
     `fits` collects each retraining's (latents, agent_values)."""
     import pwconvert.pipeline.dagger as dagger_module
 
-    scores = iter(agreement)
+    scores, pooled_scores = iter(agreement), iter(agreement if pooled is None else pooled)
     monkeypatch.setattr(dagger_module, "run_episodes", lambda *a, **k: _Visited())
-    monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(scores), "states": 4, "se": se})
+    monkeypatch.setattr(dagger_module, "on_policy", lambda *a, **k: {"metric": "accuracy", "value": next(pooled_scores), "states": 4, "se": se})
+    monkeypatch.setattr(dagger_module, "per_episode", lambda *a, **k: {"value": next(scores), "se": se})
     monkeypatch.setattr(dagger_module, "wrapper_policy", lambda *a, **k: None)
     trained = iter(range(1, 100))
     def retrain(*args, **kwargs):
@@ -121,6 +124,25 @@ def test_a_gain_within_the_noise_does_not_keep_dagger_going(monkeypatch: pytest.
     assert result.kept == 1 and result.trained.name == 1  # the wrapper measured best is still the one kept
     result = _scripted_dagger(monkeypatch, [0.9993, 0.9994, 0.9991, 0.9999], patience=2, se=0.0)
     assert [r["round"] for r in result.rounds] == [0, 1, 2, 3]  # measured exactly, 99.94% was a gain
+
+
+def test_rounds_are_compared_by_the_mean_over_their_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    # pooled over states, round 2 looks best (a long episode it plays well); per episode, round 3 is, and it is kept
+    result = _scripted_dagger(monkeypatch, [0.5, 0.7, 0.8, 0.9, 0.85, 0.85], patience=2, pooled=[0.5, 0.7, 0.95, 0.9, 0.85, 0.85])
+    assert [r["round"] for r in result.rounds] == [0, 1, 2, 3, 4, 5]
+    assert result.kept == 3 and result.rounds[3]["per_episode"] == {"value": 0.9, "se": 0.0}
+    assert [r["value"] for r in result.rounds] == [0.5, 0.7, 0.95, 0.9, 0.85, 0.85]  # the pooled figure is still recorded
+
+
+def test_the_mean_over_episodes_weighs_each_episode_the_same() -> None:
+    space = ActionSpace("discrete", 2)
+    episode = np.array([0] * 90 + [1] * 10)
+    chosen, reference = np.zeros(100, np.int64), np.zeros(100, np.int64)
+    reference[:45] = 1  # the long episode agrees on half its states, the short one on all
+    measured = per_episode(space, chosen, reference, episode)
+    assert measured["value"] == pytest.approx(0.75)  # pooled it would be 0.55
+    assert measured["se"] == pytest.approx(0.25)  # the two episodes' means, 0.5 and 1.0, have a standard deviation of 0.354
+    assert per_episode(space, chosen, reference, np.zeros(100)) == {"value": pytest.approx(0.55), "se": 0.0}
 
 
 def test_dagger_retrains_on_the_action_values_of_the_states_it_visited(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -317,8 +317,10 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
             rows.append(("reward, this bundle minus the black box (paired by seed)", difference_text(evaluation["reward_difference"])))
     dagger = meta["metrics"].get("dagger") or {}
     if len(dagger.get("rounds", [])) > 1:
-        path = " → ".join(fidelity_text(r["value"], metric) for r in dagger["rounds"])
-        rows.append((f"DAgger: on-policy {metric} per round (round {dagger['kept_round']} kept)", path))
+        compared = all("per_episode" in r for r in dagger["rounds"])
+        path = " → ".join(fidelity_text(r["per_episode"]["value"] if compared else r["value"], metric) for r in dagger["rounds"])
+        how = ", the mean over its episodes" if compared else ""
+        rows.append((f"DAgger: on-policy {metric} per round{how} (round {dagger['kept_round']} kept)", path))
     return rows
 
 

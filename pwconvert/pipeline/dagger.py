@@ -3,11 +3,12 @@
 Imitation on the black box's own states leaves the wrapper unsure on the states its own small errors lead to, and
 those errors compound once it drives (most of all for value-based agents, whose action values are often near-tied).
 Each round the current wrapper plays fresh episodes, its on-policy agreement is measured on them before they are
-trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds stop
-once agreement has not improved for `training.dagger_patience` rounds in a row, and the most faithful wrapper
-measured is kept. A round's few episodes make its measurement noisy: one dip is not the end, and a gain counts only
-when it is larger than the noise (fidelity.improved), so a wrapper already as faithful as can be measured does not
-keep retraining on chance gains. The held-out black-box episodes are never trained on, so the held-out figures and
+trained on, and they join the training (and validation) data; the heads continue from where they were. Rounds are
+compared by the mean of their episodes' agreements (fidelity.per_episode), so that one long episode does not decide
+them. Rounds stop once agreement has not improved for `training.dagger_patience` rounds in a row, and the most
+faithful wrapper measured is kept. A round's few episodes make its measurement noisy: one dip is not the end, and a
+gain counts only when it is larger than the noise (fidelity.improved), so a wrapper already as faithful as can be
+measured does not keep retraining on chance gains. The held-out black-box episodes are never trained on, so the held-out figures and
 the export check stay honest.
 """
 
@@ -24,7 +25,7 @@ from pwconvert.agents import BlackBox
 from pwconvert.manifest import Manifest
 from pwconvert.pipeline.actions import ActionMap
 from pwconvert.pipeline.collect import Policy, run_episodes
-from pwconvert.pipeline.fidelity import better, improved, on_policy
+from pwconvert.pipeline.fidelity import better, improved, on_policy, per_episode
 from pwconvert.pipeline.model import ExportedPolicy, PWNet
 from pwconvert.pipeline.train import Splits, TrainResult, train_pwnet
 from pwconvert.progress import Progress
@@ -39,7 +40,8 @@ class DaggerResult:
     trained: TrainResult
     """The most faithful wrapper measured."""
     rounds: list[dict[str, Any]] = field(default_factory=list)
-    """Per measurement: the round, its wrapper's on-policy fidelity, the states it added, its mean reward."""
+    """Per measurement: the round, its wrapper's on-policy fidelity (pooled over states, and `per_episode`, the one
+    rounds are compared by), the states it added, its mean reward."""
     kept: int = 0
     """The round whose wrapper was kept (0: the first fit)."""
 
@@ -99,14 +101,17 @@ def dagger(
                                    processes=manifest.data.processes)
             score = on_policy(actions.space, visited.actions, visited.extras["reference"], visited.extras["reference_outputs"], black_box.q_values,
                               visited.episode)
+            measured = per_episode(actions.space, visited.actions, visited.extras["reference"], visited.episode)
             stats = visited.return_stats()
-            result.rounds.append({"round": round_, **score, "episodes": per_round, "reward": None if stats is None else stats["mean"]})
+            result.rounds.append({"round": round_, **score, "per_episode": measured, "episodes": per_round,
+                                  "reward": None if stats is None else stats["mean"]})
             if on_measured is not None:
                 on_measured(round_, current)
-            misses = 0 if improved(score["metric"], score["value"], score["se"], best_score, best_se) else misses + 1
-            if better(score["metric"], score["value"], best_score):
-                best, best_score, best_se, result.kept = current, score["value"], score["se"], round_
-            if misses >= config.dagger_patience or round_ == config.dagger or (score["metric"] == "accuracy" and best_score == 1.0):
+            metric = score["metric"]
+            misses = 0 if improved(metric, measured["value"], measured["se"], best_score, best_se) else misses + 1
+            if better(metric, measured["value"], best_score):
+                best, best_score, best_se, result.kept = current, measured["value"], measured["se"], round_
+            if misses >= config.dagger_patience or round_ == config.dagger or (metric == "accuracy" and best_score == 1.0):
                 break
             new = len(latents) + np.arange(len(visited))
             latents = np.concatenate([latents, visited.extras["latents"]])

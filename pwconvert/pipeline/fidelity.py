@@ -58,6 +58,18 @@ def clustered_se(terms: np.ndarray, episode: np.ndarray) -> float:
     return float(np.sqrt(len(ids) / (len(ids) - 1) * np.sum(residuals ** 2)) / len(terms))
 
 
+def per_episode(space: ActionSpace, chosen: np.ndarray, reference: np.ndarray, episode: np.ndarray) -> dict[str, float]:
+    """The mean of the episodes' own agreements (or MSEs), each episode weighing the same, and its standard error
+    over episodes (0 with fewer than two). DAgger compares its rounds by this rather than by the figure pooled over
+    states: a round has few episodes, and pooled, one long episode (a lander that hovers until the time limit) can
+    decide which round looks best and when the rounds stop."""
+    terms = space.fidelity_terms(chosen, reference)
+    ids, cluster = np.unique(episode, return_inverse=True)
+    means = np.bincount(cluster, weights=terms) / np.bincount(cluster)
+    se = float(np.std(means, ddof=1) / np.sqrt(len(ids))) if len(ids) > 1 else 0.0
+    return {"value": float(np.mean(means)), "se": se}
+
+
 WORST_EPISODES = 3
 """Episodes named where the wrapper disagrees most."""
 
