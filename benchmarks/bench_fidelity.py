@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))  # the dueling agent of the tests, built from the CartPole example
 
-from common import EXAMPLES, example_data, machine, write_results  # noqa: E402
+from common import EXAMPLES, dagger_figure, example_data, machine, write_results  # noqa: E402
 from reference_trainer import accuracy, train_reference  # noqa: E402
 
 EPISODES = 30
@@ -272,10 +272,13 @@ def report(r: dict) -> str:
             a, b, c = sd["authors_loop_mean"], sd["pwconvert_first_fit_mean"], sd.get("pwconvert_actions_alone_mean")
             lines.append(f"| {name} | {', '.join(map(str, sd['seeds']))} | {spread(a)} | {spread(b)} | {spread(c) if c else '-'} | "
                          f"{a['seconds']:.1f} s / {b['seconds']:.1f} s ({a['seconds'] / b['seconds']:.0f}x) |")
-    lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them):", ""]
+    lines += ["", "DAgger rounds (on-policy accuracy of the wrapper that drove each round's episodes, before training on them: the mean "
+              "over the round's episodes, by which DAgger compares rounds, or, marked \"pooled\", over its states where measured before "
+              "DAgger compared by the mean; near-ties pooled):", ""]
     for name, c in r["cases"].items():
-        path = " -> ".join(_pct(x["value"]) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in c["pwconvert_dagger"]["rounds"])
-        lines.append(f"- {name}: {path}")
+        rounds = c["pwconvert_dagger"]["rounds"]
+        path = " -> ".join(_pct(dagger_figure(x)) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in rounds)
+        lines.append(f"- {name}: {path}" + ("" if all("per_episode" in x for x in rounds) else " (pooled)"))
     t = r["threads"]
     lines += ["", f"## Training threads ({t['case']}, default fit, median of {THREAD_REPEATS})", "",
               f"'idle' means no process started by the benchmark; the machine's 1-minute load average before it was {t['load_average_before']:.2f}.", "",

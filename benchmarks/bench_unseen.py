@@ -31,7 +31,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import machine, split_text, write_results  # noqa: E402
+from common import dagger_path, machine, split_text, write_results  # noqa: E402
 
 CHECK_EVERY = 5000
 OFF_POLICY = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000, "gamma": 0.99,
@@ -241,7 +241,9 @@ def report(r: dict) -> str:
         "confidence (probability; value margin for value-based agents) is at or below the prototype's. Warnings: the "
         "distinct texts wrap printed about prototypes (near-identical states, neighbouring steps, an unsure or "
         "disagreeing black box). Near-tie: the share of visited states where the black box values the "
-        "wrapper's action within 1% of its best (value-based agents only). The dueling net is the DQN's function: it tests "
+        "wrapper's action within 1% of its best (value-based agents only). DAgger rounds: each round's on-policy figure as "
+        "DAgger compared them, the mean over the round's episodes, or, marked \"(pooled)\", over its states for agents measured "
+        "before DAgger compared by the mean. The dueling net is the DQN's function: it tests "
         "the format and `agent.latent`, not another agent's behaviour. Reward difference split (`pwconvert evaluate --attribute` on wrap's "
         "30 evaluation episodes): the wrapper's return minus the black box's, paired by seed, as the sum of what the black box itself returns "
         "after replaying the wrapper's episode through its first action that is not the black box's (\"first different action\") and what "
@@ -254,7 +256,7 @@ def report(r: dict) -> str:
         for label, w in a["wraps"].items():
             fid, ev = w["fidelity"], w["evaluation"]
             shown = lambda value: f"MSE {value:.2g}" if fid["metric"] == "mse" else f"{100 * value:.2f}%"  # noqa: E731
-            rounds = " -> ".join(shown(x["value"]) for x in w["dagger"]["rounds"])
+            rounds = dagger_path(w["dagger"]["rounds"], shown)
             percentiles = [p["confidence_percentile"] for p in w["prototypes"] if p["confidence_percentile"] is not None]
             tie = f"{100 * fid['on_policy_near_tie']:.2f}%" if "on_policy_near_tie" in fid else "-"
             lines.append(

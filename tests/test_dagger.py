@@ -40,8 +40,9 @@ def test_dagger_improves_on_policy_agreement_of_a_dqn(tmp_path: Path) -> None:
     kept = meta["metrics"]["dagger"]["kept_round"]
     assert [r["round"] for r in rounds][:2] == [0, 1] and all(r["states"] > 0 for r in rounds)
     assert all(0.0 <= r["near_tie"] <= 1.0 for r in rounds)  # a DQN zip's outputs are known to be action values
-    assert kept >= 1, rounds  # a DAgger-trained wrapper was kept over the first fit ...
-    assert rounds[kept]["value"] >= rounds[0]["value"] + 0.05, rounds  # ... because it agrees more where it drives
+    compared = [r["per_episode"]["value"] for r in rounds]
+    assert kept >= 1 and kept == int(np.argmax(compared)), rounds  # a DAgger-trained wrapper was kept over the first fit ...
+    assert compared[kept] >= compared[0] + 0.05, rounds  # ... because it agrees more where it drives
     assert meta["training"]["dagger"] == 2
     assert meta["training"]["value_targets_temperature"] > 0  # the heads learned the DQN's values, not its actions alone
     assert "learning the agent's action values" in (result.bundle / MODEL_CARD).read_text()
@@ -132,6 +133,19 @@ def test_rounds_are_compared_by_the_mean_over_their_episodes(monkeypatch: pytest
     assert [r["round"] for r in result.rounds] == [0, 1, 2, 3, 4, 5]
     assert result.kept == 3 and result.rounds[3]["per_episode"] == {"value": 0.9, "se": 0.0}
     assert [r["value"] for r in result.rounds] == [0.5, 0.7, 0.95, 0.9, 0.85, 0.85]  # the pooled figure is still recorded
+
+
+def test_the_card_shows_the_rounds_as_dagger_compared_them() -> None:
+    from pwconvert.explain.card import fidelity_rows
+
+    rounds = [{"round": 0, "metric": "accuracy", "value": 0.5, "states": 9, "per_episode": {"value": 0.6, "se": 0.1}},
+              {"round": 1, "metric": "accuracy", "value": 0.9, "states": 9, "per_episode": {"value": 0.8, "se": 0.1}}]
+    meta = {"metrics": {"fidelity": {"metric": "accuracy", "test": 0.95, "train": 0.97}, "dagger": {"kept_round": 1, "rounds": rounds}}}
+    rows = dict(fidelity_rows(meta))
+    assert rows["DAgger: on-policy accuracy per round, the mean over its episodes (round 1 kept)"] == "60.00% → 80.00%"
+    for r in rounds:  # a bundle made before DAgger compared rounds this way
+        del r["per_episode"]
+    assert dict(fidelity_rows(meta))["DAgger: on-policy accuracy per round (round 1 kept)"] == "50.00% → 90.00%"
 
 
 def test_the_mean_over_episodes_weighs_each_episode_the_same() -> None:
