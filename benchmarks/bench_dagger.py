@@ -142,10 +142,49 @@ def meets_agreement_bar(score: dict) -> bool:
     return score["value"] >= exact or (score["near_tie"] >= near_tie and score["value"] >= with_exact)
 
 
-def over_seeds(case: dict) -> dict:
+STOPPING_RULES = (("per_episode", 2), ("per_episode", 1), ("per_episode", 3), ("pooled", 2), ("pooled", 3))
+"""(what DAgger compares rounds by, patience) replayed on each case's measured rounds: pwconvert's rule first, then
+other patiences, then the pooled figure DAgger compared by before."""
+
+
+def replay(rounds: list[dict], statistic: str, patience: int, budget: int) -> tuple[int, int] | None:
+    """(kept round, last round run) had DAgger compared `rounds`' measurements by `statistic` ("per_episode" or
+    "pooled") with `patience`, as pipeline.dagger does; None where it would have run a round these did not measure.
+    The wrappers are the same whatever the rule (a round's training does not depend on it), so this is what the rule
+    would have kept."""
+    from pwconvert.pipeline.fidelity import better, improved
+
+    best, best_se, misses, kept = None, 0.0, 0, 0
+    for r in rounds:
+        measured = r["measured"] if statistic == "pooled" else r["measured"]["per_episode"]
+        misses = 0 if improved("accuracy", measured["value"], measured["se"], best, best_se) else misses + 1
+        if better("accuracy", measured["value"], best):
+            best, best_se, kept = measured["value"], measured["se"], r["round"]
+        if misses >= patience or r["round"] == budget or best == 1.0:
+            return kept, r["round"]
+    return None
+
+
+def stopping_rules(seeds: list[dict], budget: int) -> list[dict]:
+    """STOPPING_RULES replayed at every seed: each rule's kept and last rounds, and how its kept wrappers did on the
+    evaluation episodes; rules that need a figure these rounds lack, or a round they did not run, are left out."""
+    rules = []
+    for statistic, patience in STOPPING_RULES:
+        if statistic == "per_episode" and not all("per_episode" in r["measured"] for s in seeds for r in s["every_round"]):
+            continue
+        replayed = [replay(s["every_round"], statistic, patience, budget) for s in seeds]
+        if None in replayed:
+            continue
+        chosen = [s["every_round"][kept] for s, (kept, _) in zip(seeds, replayed)]
+        rules.append({"statistic": statistic, "patience": patience, "kept": [kept for kept, _ in replayed], "last": [last for _, last in replayed],
+                      "on_policy": sum(r["evaluation"]["value"] for r in chosen) / len(chosen), "meets_bar": sum(r["meets_bar"] for r in chosen)})
+    return rules
+
+
+def over_seeds(case: dict, budget: int) -> dict:
     """`case` with, per seed, whether its reward meets the bound (over the evaluation's episodes and over the long
-    run) and whether it meets the issue's whole bar (agreement and the evaluation's reward), and the spread over seeds
-    of each headline figure."""
+    run) and whether it meets the issue's whole bar (agreement and the evaluation's reward), the spread over seeds
+    of each headline figure, and (with every round measured) the stopping rules replayed on DAgger's `budget`."""
     seeds = []
     for s in case["seeds"]:
         bound = within_bound(s["on_policy"]["reward"], case["black_box_reward"])
@@ -170,6 +209,7 @@ def over_seeds(case: dict) -> dict:
         differences = [r["evaluation"]["reward_difference"]["mean"] for r in agreeing]
         summary["every_round"] = {"wrappers": len(every), "meet_agreement_bar": len(agreeing), "of_them_within_bound": sum(r["within_bound"] for r in agreeing),
                                   "of_them_difference": {"min": min(differences), "max": max(differences)} if differences else None}
+        summary["stopping_rules"] = stopping_rules(seeds, budget)
     return summary
 
 
@@ -230,8 +270,25 @@ def report(r: dict) -> str:
         lines += ["", f"Over the {spread['count']} seeds (mean ± standard error, min to max): {'; '.join(summary)}."]
         if "every_round" in c:
             lines += _every_round_table(c, r["episodes"], value_based)
+        if c.get("stopping_rules"):
+            lines += _stopping_rules_table(c["stopping_rules"])
     lines.append("")
     return "\n".join(lines)
+
+
+def _stopping_rules_table(rules: list[dict]) -> list[str]:
+    """Which round each stopping rule would have kept on the rounds above."""
+    lines = ["", "Stopping rules replayed on the rounds above: a rule decides only when the rounds end and which is kept, so on these "
+             "measurements it keeps what it would have kept. \"Per episode\": the mean of a round's episodes' agreements, each episode "
+             "weighing the same (pwconvert's); \"pooled\": over the round's states (pwconvert's before). A rule that would have gone "
+             "on past the rounds measured here is left out.", "",
+             "| rounds compared by | patience | last round run, per seed | kept round, per seed | on-policy accuracy of the kept (mean over seeds) | meets the bar |",
+             "|---|---|---|---|---|---|"]
+    for rule in rules:
+        compared = "per episode" if rule["statistic"] == "per_episode" else "pooled"
+        lines.append(f"| {compared} | {rule['patience']} | {', '.join(map(str, rule['last']))} | {', '.join(map(str, rule['kept']))} | "
+                     f"{_pct(rule['on_policy'])} | {rule['meets_bar']} of {len(rule['kept'])} |")
+    return lines
 
 
 def _every_round_table(c: dict, episodes: int, value_based: bool) -> list[str]:
@@ -258,6 +315,14 @@ def _every_round_table(c: dict, episodes: int, value_based: bool) -> list[str]:
     return lines
 
 
+def _budget(key: str) -> int:
+    """The case's DAgger round budget (its manifest's `training.dagger`)."""
+    from pwconvert.manifest import load_manifest
+
+    _, example, _, manifest = CASES[key]
+    return load_manifest(EXAMPLES / example / manifest).training.dagger
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("cases", nargs="*", metavar="CASE", help=", ".join(CASES))
@@ -267,13 +332,12 @@ def main() -> None:
     if unknown := [key for key in keys if key not in CASES]:
         parser.error(f"unknown case {', '.join(unknown)}; the cases are {', '.join(CASES)}")
     path = HERE / "dagger.json"
-    order = [title for title, *_ in CASES.values()]
     for key in keys or [None]:  # each case is written as soon as it is measured
         cases = json.loads(path.read_text())["cases"] if path.exists() else {}
         if key is not None:
             cases[CASES[key][0]] = run(key)
         results = {"episodes": EPISODES, "long_run": LONG_RUN, "policy_bar": POLICY_BAR, "value_bar": dict(zip(("exact", "near_tie", "with_exact"), VALUE_BAR)),
-                   "cases": {title: over_seeds(cases[title]) for title in order if title in cases}}
+                   "cases": {title: over_seeds(cases[title], _budget(key)) for key, (title, *_) in CASES.items() if title in cases}}
         print(f"wrote {path} and {write_results(path, results, report)}", flush=True)
 
 

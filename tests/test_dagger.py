@@ -135,6 +135,18 @@ def test_rounds_are_compared_by_the_mean_over_their_episodes(monkeypatch: pytest
     assert [r["value"] for r in result.rounds] == [0.5, 0.7, 0.95, 0.9, 0.85, 0.85]  # the pooled figure is still recorded
 
 
+@pytest.mark.parametrize("agreement, patience, se", [([0.5, 0.7, 0.6, 0.8, 0.75, 0.7, 0.9], 2, 0.0), ([0.5, 0.7, 0.6, 0.8], 1, 0.0),
+                                                     ([0.9993, 0.9994, 0.9991, 0.9999], 2, 0.0002), ([0.5, 0.6, 0.7], 3, 0.0)])
+def test_bench_dagger_replays_daggers_own_rule(monkeypatch: pytest.MonkeyPatch, agreement: list[float], patience: int, se: float) -> None:
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import bench_dagger
+
+    result = _scripted_dagger(monkeypatch, agreement, patience, se=se)
+    measured = [{"round": r["round"], "measured": {"value": r["value"], "se": r["se"], "per_episode": r["per_episode"]}} for r in result.rounds]
+    assert bench_dagger.replay(measured, "per_episode", patience, len(agreement) - 1) == (result.kept, result.rounds[-1]["round"])
+    assert bench_dagger.replay(measured[:-1], "per_episode", patience, len(agreement) - 1) is None  # it needs the round it stopped at
+
+
 def test_the_card_shows_the_rounds_as_dagger_compared_them() -> None:
     from pwconvert.explain.card import fidelity_rows
 

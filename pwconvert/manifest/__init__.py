@@ -227,8 +227,9 @@ class TrainingConfig:
     """DAgger rounds after the first fit: the wrapper drives, the black box labels what it visits, the heads retrain
     on everything; rounds stop early once on-policy agreement stops improving (see `dagger_patience`; 0: off)."""
     dagger_patience: int = 2
-    """DAgger stops after this many rounds in a row that did not measure better than the best wrapper so far by more
-    than one standard error: one round's agreement, from a few episodes, can dip while the next round's improves."""
+    """DAgger stops after this many rounds in a row whose agreement (the mean over their episodes) did not beat the
+    best wrapper's so far by more than one standard error: one round's, from a few episodes, can dip while the next
+    round's improves."""
     dagger_episodes: int | None = None
     """Episodes the wrapper drives per DAgger round (None: as many as the data's episodes, at least 4; 10 with steps)."""
 
