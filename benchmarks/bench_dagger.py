@@ -34,6 +34,8 @@ from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
@@ -210,6 +212,9 @@ def over_seeds(case: dict, budget: int) -> dict:
         summary["every_round"] = {"wrappers": len(every), "meet_agreement_bar": len(agreeing), "of_them_within_bound": sum(r["within_bound"] for r in agreeing),
                                   "of_them_difference": {"min": min(differences), "max": max(differences)} if differences else None}
         summary["stopping_rules"] = stopping_rules(seeds, budget)
+        if all("per_episode" in r["measured"] for r in every):  # how noisy each figure is, on the same rounds
+            summary["measured_se"] = {"per_episode": float(np.mean([r["measured"]["per_episode"]["se"] for r in every])),
+                                      "pooled": float(np.mean([r["measured"]["se"] for r in every]))}
     return summary
 
 
@@ -271,12 +276,12 @@ def report(r: dict) -> str:
         if "every_round" in c:
             lines += _every_round_table(c, r["episodes"], value_based)
         if c.get("stopping_rules"):
-            lines += _stopping_rules_table(c["stopping_rules"])
+            lines += _stopping_rules_table(c["stopping_rules"], c.get("measured_se"))
     lines.append("")
     return "\n".join(lines)
 
 
-def _stopping_rules_table(rules: list[dict]) -> list[str]:
+def _stopping_rules_table(rules: list[dict], measured_se: dict | None) -> list[str]:
     """Which round each stopping rule would have kept on the rounds above."""
     lines = ["", "Stopping rules replayed on the rounds above: a rule decides only when the rounds end and which is kept, so on these "
              "measurements it keeps what it would have kept. \"Per episode\": the mean of a round's episodes' agreements, each episode "
@@ -288,6 +293,9 @@ def _stopping_rules_table(rules: list[dict]) -> list[str]:
         compared = "per episode" if rule["statistic"] == "per_episode" else "pooled"
         lines.append(f"| {compared} | {rule['patience']} | {', '.join(map(str, rule['last']))} | {', '.join(map(str, rule['kept']))} | "
                      f"{_pct(rule['on_policy'])} | {rule['meets_bar']} of {len(rule['kept'])} |")
+    if measured_se:
+        lines += ["", f"A round's standard error, averaged over every round above: {_pct(measured_se['per_episode'])} per episode, "
+                  f"{_pct(measured_se['pooled'])} pooled (episodes as the units in both)."]
     return lines
 
 

@@ -184,6 +184,15 @@ def Rounds(rounds: Value, places: int = 1) -> Calc:  # noqa: N802
     return Calc(lambda rs: " -> ".join(f"{100 * r['value']:.{places}f}%" for r in rs), (rounds,))
 
 
+def _rule(statistic: str, patience: int) -> Calc:
+    """A stopping rule bench_dagger replayed on the `dqn` case's rounds."""
+    def pick(rules: list[dict]) -> dict:
+        found = [r for r in rules if r["statistic"] == statistic and r["patience"] == patience]
+        assert len(found) == 1, f"{DAGGER}: {len(found)} replays of ({statistic}, {patience})"
+        return found[0]
+    return Calc(pick, (J(DAGGER, f"{DQN_EXAMPLE}/stopping_rules"),))
+
+
 def below(value: Value, bound: Value) -> Calc:
     """`value`, where README says it is under `bound`; otherwise a text no placeholder prints, so the passage fails."""
     return Calc(lambda v, b: v if v < b else f"{v} (not under {b})", (value, bound))
@@ -396,8 +405,8 @@ FIGURES: list[Figure] = [
       "{:.1f} ± {:.1f} on the {} evaluation episodes, within 5% at {} of the {} seeds, and {:.1f} ± {:.1f} over {} (minus the black box, paired "
       "by seed, {:.1f} ± {:.1f}), for {:.0f} s of training per seed on average against {:.0f} s. The issue's bar for a value-based agent is at "
       "least {:.0%} exact on-policy agreement, or at least {:.0%} within 1% of the best action value with at least {:.0%} exact, and the "
-      "30-episode reward within 5% of the black box's. Exact agreement stays under {:.0%} at every seed ({:.1%} at most); the alternative, "
-      "with the reward bound, holds at {} of the {} seeds, the default training seed {} among them ({:.1%} exact, {:.1%} within 1%, {:.1f} "
+      "30-episode reward within 5% of the black box's. Exact agreement reaches {:.0%} at {} of the {} seeds ({:.1%} at most); the bar, one "
+      "way or the other, holds at {} of the {} seeds, the default training seed {} among them ({:.1%} exact, {:.1%} within 1%, {:.1f} "
       "against {:.1f}).",
       J(DAGGER, f"{DQN_EXAMPLE}/prototypes"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/training/standard_error"),
@@ -410,7 +419,9 @@ FIGURES: list[Figure] = [
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_difference/mean"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/long_run_difference/standard_error"),
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/seconds/mean"), J(DAGGER, f"{DQN_PAPER}/over_seeds/seconds/mean"),
       J(DAGGER, "value_bar/exact"), J(DAGGER, "value_bar/near_tie"), J(DAGGER, "value_bar/with_exact"),
-      J(DAGGER, "value_bar/exact"), below(J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/on_policy/max"), J(DAGGER, "value_bar/exact")),
+      J(DAGGER, "value_bar/exact"),
+      Calc(lambda seeds, bar: sum(s["on_policy"]["value"] >= bar for s in seeds), (J(DAGGER, f"{DQN_EXAMPLE}/seeds"), J(DAGGER, "value_bar/exact"))),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/on_policy/max"),
       J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/meets_bar"), J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"),
       only_if(J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/seed"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/meets_bar")), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/value"), J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/near_tie"),
       J(DAGGER, f"{DQN_EXAMPLE}/seeds/0/on_policy/reward/mean"), J(DAGGER, f"{DQN_EXAMPLE}/black_box_reward/mean")),
@@ -426,6 +437,16 @@ FIGURES: list[Figure] = [
       "{} wrappers that meet the bar's agreement part, {} meet the reward bound, their reward minus the black box's ranging from {:.1f} to {:+.1f}.",
       J(DAGGER, "episodes"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/meet_agreement_bar"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_within_bound"),
       J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_difference/min"), J(DAGGER, f"{DQN_EXAMPLE}/every_round/of_them_difference/max")),
+    F("Pooled over states with a patience of 2, DAgger's rule before, the rounds end before the budget at {} of the {} seeds, and the wrappers "
+      "kept meet the bar at {} ({:.1%} exact on average, against {:.1%}); with a patience of {} the pooled figure keeps the same rounds as the "
+      "mean over episodes. So on this agent the gain is in running the rounds out, which the mean over episodes does at a patience of {}: its "
+      "standard error, averaged over the rounds, is {:.1f} points against {:.1f} pooled.",
+      Calc(lambda rule, budget: sum(last < budget for last in rule["last"]), (_rule("pooled", 2), Code("pwconvert/manifest/__init__.py", r"^    dagger: int = (\d+)"))),
+      J(DAGGER, f"{DQN_EXAMPLE}/over_seeds/count"), Calc(lambda rule: rule["meets_bar"], (_rule("pooled", 2),)),
+      Calc(lambda rule: rule["on_policy"], (_rule("pooled", 2),)), Calc(lambda rule: rule["on_policy"], (_rule("per_episode", 2),)),
+      only_if(Calc(lambda rule: rule["patience"], (_rule("pooled", 3),)), Calc(lambda a, b: a["kept"] == b["kept"], (_rule("pooled", 3), _rule("per_episode", 2)))),
+      Code("pwconvert/manifest/__init__.py", r"^    dagger_patience: int = (\d+)"),
+      Percent(J(DAGGER, f"{DQN_EXAMPLE}/measured_se/per_episode")), Percent(J(DAGGER, f"{DQN_EXAMPLE}/measured_se/pooled"))),
     F("An SB3 DQN agrees with it on {:.2%} of the states it visits ({:.2%} within {:.0%} of the best Q-value) and scores {:.1f} against the agent's {:.1f}; "
       "with init's first prototype per action only, {:.2%} and {:.1f}.",
       J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy"), J(UNSEEN, f"{DQN_INIT}/fidelity/on_policy_near_tie"),
