@@ -8,8 +8,8 @@ compared by the mean of their episodes' agreements (fidelity.per_episode), so th
 them. Rounds stop once agreement has not improved for `training.dagger_patience` rounds in a row, and the most
 faithful wrapper measured is kept. A round's few episodes make its measurement noisy: one dip is not the end, and a
 gain counts only when it is larger than the noise (fidelity.improved), so a wrapper already as faithful as can be
-measured does not keep retraining on chance gains. The held-out black-box episodes are never trained on, so the held-out figures and
-the export check stay honest.
+measured does not keep retraining on chance gains. The held-out black-box episodes are never trained on, so the
+held-out figures and the export check stay honest.
 """
 
 from __future__ import annotations
