@@ -180,8 +180,9 @@ def Percent(value: Value) -> Calc:  # noqa: N802
 
 
 def Rounds(rounds: Value, places: int = 1) -> Calc:  # noqa: N802
-    """A DAgger round list (bundle.json's, or a benchmark's) as README prints it: `50.7% -> 73.3% -> ...`."""
-    return Calc(lambda rs: " -> ".join(f"{100 * r['value']:.{places}f}%" for r in rs), (rounds,))
+    """A DAgger round list (bundle.json's, or a benchmark's) as README prints it, each round as DAgger compared it
+    (its mean over episodes, or pooled where measured before DAgger compared by it): `50.7% -> 73.3% -> ...`."""
+    return Calc(lambda rs: " -> ".join(f"{100 * r.get('per_episode', r)['value']:.{places}f}%" for r in rs), (rounds,))
 
 
 def _rule(statistic: str, patience: int) -> Calc:
