@@ -227,6 +227,26 @@ def speedup(case: str) -> Calc:
     return Ratio(J(FIDELITY, f"{case}/authors_loop/seconds"), J(FIDELITY, f"{case}/pwconvert_first_fit/seconds"))
 
 
+TRAINING_CASES = (CARTPOLE_PPO, LUNAR_PPO, LUNAR_DQN, DUELING)
+"""bench_fidelity's agents."""
+
+
+def nearest_bound(case: str, first_seed: bool) -> Calc:
+    """`case`'s training-time ratio (authors' loop over pwconvert's default fit), at the run's first seed or by the
+    mean over its seeds, where README says it is the smallest of the four and every one meets the issue's 30x;
+    otherwise a text no placeholder prints, so the passage fails."""
+    def ratio(agent: str) -> Calc:
+        if first_seed:
+            return speedup(agent)
+        return Ratio(J(FIDELITY, f"{agent}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{agent}/seeds/pwconvert_first_fit_mean/seconds"))
+
+    def check(*ratios: float) -> object:
+        ours = ratios[TRAINING_CASES.index(case)]
+        return ours if ours == min(ratios) and ours >= 30 else f"{ours} (not the smallest of {ratios}, or under 30x)"
+
+    return Calc(check, tuple(ratio(agent) for agent in TRAINING_CASES))
+
+
 def node_cost(env: str) -> Calc:
     """Microseconds per graph node the wrapper adds at batch 1: the latency difference over the node difference."""
     row, prof = f"inference/{env}/batch_1", f"inference/{env}/profile_batch_1"
@@ -368,8 +388,8 @@ FIGURES: list[Figure] = [
       J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.001/value"), J(NEAR_TIES, f"{LUNAR_DQN}/policies/margin=0.001/reward/mean"), J(NEAR_TIES, "long_run")),
     # Value-based and unseen agents (bench_fidelity.py, bench_unseen.py)
     F("agrees with it on {:.1%} of the states it visits when it drives ({:.1%} within {:.0%} of the best Q-value) and scores {:.1f} against the black "
-      "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({}, measured "
-      "while driving; round {}'s wrapper is kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f} against the black box's {:.1f}",
+      "box's {:.1f}; the paper authors' training loop, {:.1%} ({:.1%}) and {:.1f}. pwconvert's DAgger rounds ({}, each round's mean "
+      "over its episodes, measured while driving; round {}'s wrapper is kept) end at {:.1%} agreement, {:.1%} within {:.0%}, and a reward of {:.1f} against the black box's {:.1f}",
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/value"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie"),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/near_tie_margin"), J(FIDELITY, f"{LUNAR_DQN}/pwconvert_first_fit/on_policy/reward/mean"),
       J(FIDELITY, f"{LUNAR_DQN}/black_box_reward/mean"),
@@ -509,9 +529,9 @@ FIGURES: list[Figure] = [
       *(J(FIDELITY, f"{case}/seeds/{trainer}_mean/{key}") for case in (CARTPOLE_PPO, LUNAR_PPO, DUELING, LUNAR_DQN)
         for trainer in ("pwconvert_first_fit", "authors_loop") for key in ("held_out", "standard_error")),
       J(FIDELITY, f"{LUNAR_DQN}/pwconvert_dagger/held_out")),
-    F("All four meet the time both at this run's first seed and by the mean of its {} seeds (the DQN, nearest the bound: {:.0f}x and {:.0f}x)",
-      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), speedup(LUNAR_DQN),
-      Ratio(J(FIDELITY, f"{LUNAR_DQN}/seeds/authors_loop_mean/seconds"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_first_fit_mean/seconds"))),
+    F("All four meet the time both at this run's first seed and by the mean of its {} seeds (nearest the bound: the DQN at {:.0f}x at the first "
+      "seed, LunarLander PPO at {:.0f}x by the mean)",
+      Calc(len, (J(FIDELITY, f"{LUNAR_DQN}/seeds/seeds"),)), nearest_bound(LUNAR_DQN, first_seed=True), nearest_bound(LUNAR_PPO, first_seed=False)),
     F("learning the Q-values instead of the actions alone ({:.2%} ± {:.2%} over the same seeds)",
       J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/held_out"), J(FIDELITY, f"{LUNAR_DQN}/seeds/pwconvert_actions_alone_mean/standard_error")),
     F("Over {} training seeds ([`benchmarks/SCHEDULES.md`](benchmarks/SCHEDULES.md), `python benchmarks/bench_schedules.py`), the polish lifts "
