@@ -44,6 +44,10 @@ def test_wrap_validate_and_run_the_example_end_to_end(tmp_path: Path, wide_conso
     assert score["se"] >= 0 and bool(score["worst_episodes"]) == (score["value"] < 1)
     assert all(evaluation["seed"] <= w["seed"] < evaluation["seed"] + evaluation["episodes"] for w in score["worst_episodes"])
     assert ("worst of 30 episodes" in card) == bool(score["worst_episodes"])
+    rounds = meta["metrics"]["dagger"]["rounds"]  # the table and the card show the rounds as DAgger compared them
+    assert len(rounds) > 1 and all(0 <= r["per_episode"]["value"] <= 1 and r["per_episode"]["se"] >= 0 for r in rounds)
+    assert " -> ".join(f"{100 * r['per_episode']['value']:.2f}%" for r in rounds) in result.output
+    assert " → ".join(f"{100 * r['per_episode']['value']:.2f}%" for r in rounds) in card
 
     manifest = load_manifest(EXAMPLE_MANIFEST)
     bundle = Bundle.load(bundle_dir)

@@ -160,6 +160,20 @@ def test_the_card_shows_the_rounds_as_dagger_compared_them() -> None:
     assert dict(fidelity_rows(meta))["DAgger: on-policy accuracy per round (round 1 kept)"] == "50.00% → 90.00%"
 
 
+def test_wraps_table_shows_the_rounds_as_dagger_compared_them() -> None:
+    from rich.console import Console
+
+    from pwconvert.cli.app import _wrap_table
+
+    rounds = [{"round": 0, "value": 0.5, "per_episode": {"value": 0.6, "se": 0.1}}, {"round": 1, "value": 0.9, "per_episode": {"value": 0.8, "se": 0.1}}]
+    result = SimpleNamespace(metric="accuracy", evaluation=None, fidelity={"test": 0.95}, dagger=rounds, timings={}, peak_rss_mb={},
+                             export=SimpleNamespace(max_abs_diff={"actions": 1e-6}, tolerance_used=0.01))
+    console = Console(width=200, record=True)
+    console.print(_wrap_table(result))
+    text = console.export_text()
+    assert "per DAgger round, its episodes' mean" in text and "60.00% -> 80.00%" in text and "50.00%" not in text
+
+
 def test_the_mean_over_episodes_weighs_each_episode_the_same() -> None:
     space = ActionSpace("discrete", 2)
     episode = np.array([0] * 90 + [1] * 10)

@@ -172,7 +172,7 @@ def _wrap_table(result: Any) -> Table:
             label = {"train": "training", "val": "validation", "test": "held-out"}[split]
             table.add_row(f"{label} {result.metric} (black-box episodes)", as_text(result.fidelity[split]))
     if len(result.dagger) > 1:
-        table.add_row(f"on-policy {result.metric} per DAgger round", " -> ".join(as_text(r["value"]) for r in result.dagger))
+        table.add_row(f"on-policy {result.metric} per DAgger round, its episodes' mean", " -> ".join(as_text(r["per_episode"]["value"]) for r in result.dagger))
     worst = max(result.export.max_abs_diff.values())
     table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tolerance)")
     for stage, seconds in result.timings.items():
