@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))  # the dueling agent of the tests, built from the CartPole example
 
-from common import EXAMPLES, dagger_figure, example_data, machine, write_results  # noqa: E402
+from common import EXAMPLES, example_data, machine, write_results  # noqa: E402
 from reference_trainer import accuracy, train_reference  # noqa: E402
 
 EPISODES = 30
@@ -233,6 +233,8 @@ def _reward(stats: dict | None) -> str:
 
 
 def report(r: dict) -> str:
+    from pwconvert.explain.card import dagger_figures
+
     m = r["machine"]
     lines = [
         "# Fidelity: pwconvert's default training and DAgger against the authors' loop",
@@ -277,8 +279,9 @@ def report(r: dict) -> str:
               "DAgger compared by the mean; near-ties pooled):", ""]
     for name, c in r["cases"].items():
         rounds = c["pwconvert_dagger"]["rounds"]
-        path = " -> ".join(_pct(dagger_figure(x)) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for x in rounds)
-        lines.append(f"- {name}: {path}" + ("" if all("per_episode" in x for x in rounds) else " (pooled)"))
+        figures, compared = dagger_figures(rounds)
+        path = " -> ".join(_pct(value) + (f" ({_pct(x['near_tie'])} near-tie)" if "near_tie" in x else "") for value, x in zip(figures, rounds))
+        lines.append(f"- {name}: {path}" + ("" if compared else " (pooled)"))
     t = r["threads"]
     lines += ["", f"## Training threads ({t['case']}, default fit, median of {THREAD_REPEATS})", "",
               f"'idle' means no process started by the benchmark; the machine's 1-minute load average before it was {t['load_average_before']:.2f}.", "",

@@ -151,16 +151,14 @@ def split_text(attribution: dict | None) -> str:
     return "first different action {}; later play {} ({})".format(*figures)
 
 
-def dagger_figure(measured: dict) -> float:
-    """A DAgger round's figure as DAgger compared rounds: the mean over its episodes, or, in results measured before
-    DAgger compared by it, the figure pooled over states (dagger_path marks those)."""
-    return measured.get("per_episode", measured)["value"]
-
-
 def dagger_path(rounds: list[dict], shown: Callable[[float], str]) -> str:
-    """A wrap's DAgger rounds, first fit first, each as dagger_figure; "(pooled)" where they were measured pooled."""
-    path = " -> ".join(shown(dagger_figure(r)) for r in rounds)
-    return path if all("per_episode" in r for r in rounds) else f"{path} (pooled)"
+    """A wrap's DAgger rounds, first fit first, as DAgger compared them (card.dagger_figures); "(pooled)" where they
+    were measured before DAgger compared by the mean over episodes."""
+    from pwconvert.explain.card import dagger_figures
+
+    figures, compared = dagger_figures(rounds)
+    path = " -> ".join(map(shown, figures))
+    return path if compared else f"{path} (pooled)"
 
 
 def write_results(path: Path, results: dict, report: Callable[[dict], str]) -> Path:

@@ -152,7 +152,7 @@ def _add_on_policy_details(table: Table, score: dict[str, Any], episodes: int) -
 
 
 def _wrap_table(result: Any) -> Table:
-    from pwconvert.explain.card import difference_text, on_policy_text
+    from pwconvert.explain.card import dagger_figures, difference_text, on_policy_text
 
     table = Table(title="pwconvert wrap", show_header=True, header_style="bold")
     table.add_column("measure")
@@ -172,7 +172,7 @@ def _wrap_table(result: Any) -> Table:
             label = {"train": "training", "val": "validation", "test": "held-out"}[split]
             table.add_row(f"{label} {result.metric} (black-box episodes)", as_text(result.fidelity[split]))
     if len(result.dagger) > 1:
-        table.add_row(f"on-policy {result.metric} per DAgger round, its episodes' mean", " -> ".join(as_text(r["per_episode"]["value"]) for r in result.dagger))
+        table.add_row(f"on-policy {result.metric} per DAgger round, its episodes' mean", " -> ".join(map(as_text, dagger_figures(result.dagger)[0])))
     worst = max(result.export.max_abs_diff.values())
     table.add_row("ONNX vs torch, max |diff|", f"{worst:.2g} ({100 * result.export.tolerance_used:.0f}% of tolerance)")
     for stage, seconds in result.timings.items():

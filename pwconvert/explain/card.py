@@ -53,6 +53,13 @@ def _split_text(attribution: dict[str, Any] | None) -> str:
     return f"; of it, {first} is the black box's own play after the bundle's first different action ({differ}) and {later} the bundle's later play"
 
 
+def dagger_figures(rounds: list[dict[str, Any]]) -> tuple[list[float], bool]:
+    """Each DAgger round's figure as DAgger compared rounds, the mean over its episodes, and True; or, for rounds
+    recorded before DAgger compared by it, the figure pooled over their states, and False."""
+    compared = all("per_episode" in r for r in rounds)
+    return [r["per_episode"]["value"] if compared else r["value"] for r in rounds], compared
+
+
 def fidelity_text(value: float | None, metric: str) -> str:
     if value is None:
         return "n/a"
@@ -317,8 +324,8 @@ def fidelity_rows(meta: dict[str, Any]) -> list[tuple[str, str]]:
             rows.append(("reward, this bundle minus the black box (paired by seed)", difference_text(evaluation["reward_difference"])))
     dagger = meta["metrics"].get("dagger") or {}
     if len(dagger.get("rounds", [])) > 1:
-        compared = all("per_episode" in r for r in dagger["rounds"])
-        path = " → ".join(fidelity_text(r["per_episode"]["value"] if compared else r["value"], metric) for r in dagger["rounds"])
+        figures, compared = dagger_figures(dagger["rounds"])
+        path = " → ".join(fidelity_text(value, metric) for value in figures)
         how = ", the mean over its episodes" if compared else ""
         rows.append((f"DAgger: on-policy {metric} per round{how} (round {dagger['kept_round']} kept)", path))
     return rows
